@@ -122,14 +122,19 @@ def _converter(hint: Any) -> tuple[Converter, Shape | None]:
         return (lambda value, where: None if value is None else inner(value, where)), None
     if origin is tuple:
         args = get_args(hint)
-        if len(args) != 2 or args[1] is not Ellipsis:
-            raise TypeError(f"only homogeneous tuples are supported, got {hint!r}")
-        item, _ = _converter(args[0])
+        if len(args) == 2 and args[1] is Ellipsis:
+            length, items = None, [_converter(args[0])[0]]
+        elif args and Ellipsis not in args:  # fixed length, e.g. a (low, high) range
+            length, items = len(args), [_converter(a)[0] for a in args]
+        else:
+            raise TypeError(f"unsupported tuple {hint!r}")
 
         def sequence(value: Any, where: str) -> tuple:
             if not isinstance(value, (list, tuple)):
                 raise ConfigError(f"{where}: expected a list, got {_describe(value)}")
-            return tuple(item(v, f"{where}[{i}]") for i, v in enumerate(value))
+            if length is not None and len(value) != length:
+                raise ConfigError(f"{where}: expected a list of {length} values, got {_describe(value)}")
+            return tuple((items[i] if length else items[0])(v, f"{where}[{i}]") for i, v in enumerate(value))
 
         return sequence, None
     if origin is dict:
@@ -261,7 +266,11 @@ def _schema_of(hint: Any) -> dict[str, Any]:
         args = [a for a in get_args(hint) if a is not type(None)]
         return {"anyOf": [_schema_of(args[0]), {"type": "null"}]}
     if origin is tuple:
-        return {"type": "array", "items": _schema_of(get_args(hint)[0])}
+        args = get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return {"type": "array", "items": _schema_of(args[0])}
+        return {"type": "array", "prefixItems": [_schema_of(a) for a in args], "items": False,
+                "minItems": len(args)}
     if origin is dict:
         return {"type": "object", "additionalProperties": _schema_of(get_args(hint)[1])}
     if dataclasses.is_dataclass(hint):

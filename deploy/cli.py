@@ -12,12 +12,15 @@ from bus.errors import LocokitError
 COMMANDS = {
     "run": ("deploy.commands.run", "the daemon: run a robot config in lockstep or real time"),
     "sim": ("deploy.commands.sim", "the MuJoCo bridge as its own real-time process on the bus"),
+    "train-policy": ("deploy.commands.train_policy", "train a walking policy with PPO and export it"),
+    "export-policy": ("deploy.commands.export_policy", "export a training checkpoint with its contract"),
+    "eval-policy": ("deploy.commands.eval_policy", "walk, tracking and push trials of a policy in the daemon"),
 }
 
 
 def _usage() -> str:
     lines = ["usage: locokit <command> [options]    (locokit <command> --help for each)", "", "commands:"]
-    lines += [f"  {name:<10} {doc}" for name, (_, doc) in COMMANDS.items()]
+    lines += [f"  {name:<14} {doc}" for name, (_, doc) in COMMANDS.items()]
     return "\n".join(lines)
 
 

@@ -59,6 +59,9 @@ class RobotConfig:
     foot_names: tuple[str, ...]
     default_joint_angles: dict[str, float]
     model: ModelSpec
+    # The largest horizontal push on the base the robot is built to take, N (the paper's 100 N for ANYmal C;
+    # the same acceleration on the A1 is 25 N). Training pushes, push trials and attack envelopes use it.
+    max_push_force_n: float
     stand: StandConfig = field(default_factory=StandConfig)
     damp: DampConfig = field(default_factory=DampConfig)
     sim: SimSection = field(default_factory=SimSection)
@@ -73,6 +76,8 @@ class RobotConfig:
             raise ValueError(f"default_joint_angles: missing {missing}, not robot joints {extra}")
         if tuple(self.foot_names) != tuple(self.model.foot_links):
             raise ValueError(f"foot_names {list(self.foot_names)} must equal model.foot_links")
+        if not self.max_push_force_n >= 0:
+            raise ValueError(f"max_push_force_n: expected >= 0 N, got {self.max_push_force_n}")
         if not 0 < self.fall_tilt_deg < 180:
             raise ValueError(f"fall_tilt_deg: expected in (0, 180), got {self.fall_tilt_deg}")
 

@@ -36,6 +36,7 @@ class RewardScales:
     tracking_ang_vel: float = 0.5
     lin_vel_z: float = -2.0
     ang_vel_xy: float = -0.05
+    orientation: float = 0.0  # legged_gym's ANYmal C flat: -5
     torques: float = -2e-4
     dof_acc: float = -2.5e-7
     feet_air_time: float = 1.0
@@ -324,7 +325,8 @@ class BatchEnv:
         air *= np.linalg.norm(self.commands[:, :2], axis=1) > 0.1
         self.feet_air_time *= ~contact_filt
         inputs = RewardInputs(
-            commands=self.commands, lin_vel_b=lin_vel_b, ang_vel_b=ang_vel_b, torques=self.torques,
+            commands=self.commands, lin_vel_b=lin_vel_b, ang_vel_b=ang_vel_b,
+            projected_gravity=projected_gravity_batch(self.qpos[:, 3:7]), torques=self.torques,
             dof_pos=self.qpos[:, self._qadr], dof_vel=self.qvel[:, self._dadr], last_dof_vel=self.last_dof_vel,
             actions=self.actions, last_actions=self.last_actions, soft_dof_limits=self.soft_dof_limits,
             collisions=self._contact_force(self._pen_adr) > _COLLISION_N, feet_air_reward=air, dt=self.dt,

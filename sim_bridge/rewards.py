@@ -19,6 +19,7 @@ class RewardInputs:
     commands: np.ndarray  # (n, 3) vx m/s, vy m/s, wz rad/s
     lin_vel_b: np.ndarray  # (n, 3) base linear velocity, base frame, m/s
     ang_vel_b: np.ndarray  # (n, 3) base angular velocity, base frame, rad/s
+    projected_gravity: np.ndarray  # (n, 3) unit gravity in the base frame
     torques: np.ndarray  # (n, 12) N m, of the last physics step
     dof_pos: np.ndarray  # (n, 12) rad
     dof_vel: np.ndarray  # (n, 12) rad/s
@@ -47,6 +48,10 @@ def _reward_lin_vel_z(r: RewardInputs) -> np.ndarray:
 
 def _reward_ang_vel_xy(r: RewardInputs) -> np.ndarray:
     return np.sum(np.square(r.ang_vel_b[:, :2]), axis=1)
+
+
+def _reward_orientation(r: RewardInputs) -> np.ndarray:
+    return np.sum(np.square(r.projected_gravity[:, :2]), axis=1)
 
 
 def _reward_torques(r: RewardInputs) -> np.ndarray:

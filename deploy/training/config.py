@@ -1,0 +1,182 @@
+"""Training config files (`configs/train/*.toml`): the task, the networks and every PPO value, explicit.
+
+rsl_rl's constructors have defaults of their own that differ from legged_gym's; here every algorithm
+and network value is a required key, so a config file says everything its run used. Paths are
+relative to the file. The push bound is the robot file's (`max_push_force_n`), never the train file's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from bus.errors import ConfigError
+from bus.records import build, to_builtin
+from deploy.config import RobotConfig, load_robot_config
+from sim_bridge.batch_env import TaskConfig
+
+
+@dataclass(frozen=True, slots=True)
+class DistributionSection:
+    class_name: Literal["GaussianDistribution"]
+    init_std: float
+    std_type: Literal["scalar", "log"]
+
+
+@dataclass(frozen=True, slots=True)
+class ActorSection:
+    class_name: Literal["MLPModel"]
+    hidden_dims: tuple[int, ...]
+    activation: Literal["elu", "relu", "tanh", "selu", "lrelu", "sigmoid", "softplus", "gelu", "swish", "mish"]
+    obs_normalization: bool
+    distribution_cfg: DistributionSection
+
+    def __post_init__(self) -> None:
+        if not self.hidden_dims or min(self.hidden_dims) < 1:
+            raise ValueError(f"hidden_dims: expected one or more positive widths, got {list(self.hidden_dims)}")
+
+
+@dataclass(frozen=True, slots=True)
+class CriticSection:
+    class_name: Literal["MLPModel"]
+    hidden_dims: tuple[int, ...]
+    activation: Literal["elu", "relu", "tanh", "selu", "lrelu", "sigmoid", "softplus", "gelu", "swish", "mish"]
+    obs_normalization: bool
+
+    def __post_init__(self) -> None:
+        if not self.hidden_dims or min(self.hidden_dims) < 1:
+            raise ValueError(f"hidden_dims: expected one or more positive widths, got {list(self.hidden_dims)}")
+
+
+@dataclass(frozen=True, slots=True)
+class AlgorithmSection:
+    """rsl_rl.algorithms.PPO's arguments, by their names there."""
+
+    class_name: Literal["PPO"]
+    num_learning_epochs: int
+    num_mini_batches: int
+    clip_param: float
+    gamma: float
+    lam: float
+    value_loss_coef: float
+    entropy_coef: float
+    learning_rate: float
+    max_grad_norm: float
+    optimizer: Literal["adam", "adamw", "sgd", "rmsprop"]
+    use_clipped_value_loss: bool
+    schedule: Literal["adaptive", "fixed"]
+    desired_kl: float
+    normalize_advantage_per_mini_batch: bool
+
+    def __post_init__(self) -> None:
+        checks = {"num_learning_epochs": self.num_learning_epochs >= 1, "num_mini_batches": self.num_mini_batches >= 1,
+                  "clip_param": self.clip_param > 0, "gamma": 0 < self.gamma <= 1, "lam": 0 <= self.lam <= 1,
+                  "learning_rate": self.learning_rate > 0, "max_grad_norm": self.max_grad_norm > 0,
+                  "desired_kl": self.desired_kl > 0}
+        if bad := [k for k, ok in checks.items() if not ok]:
+            raise ValueError(f"out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
+
+
+@dataclass(frozen=True, slots=True)
+class RunnerSection:
+    num_steps_per_env: int      # policy steps per environment per iteration
+    max_iterations: int
+    save_interval: int          # a checkpoint every this many iterations (and at the end)
+    init_at_random_ep_len: bool  # legged_gym: stagger the first episodes so resets spread out
+    log_interval: int = 10      # a console line every this many iterations (every one goes to the log file)
+
+    def __post_init__(self) -> None:
+        if min(self.num_steps_per_env, self.max_iterations, self.save_interval, self.log_interval) < 1:
+            raise ValueError(f"expected num_steps_per_env, max_iterations, save_interval, log_interval >= 1: {self}")
+
+
+@dataclass(frozen=True, slots=True)
+class _TrainFile:
+    name: str
+    robot: str
+    seed: int
+    run_dir: str
+    export_dir: str
+    task: TaskConfig
+    runner: RunnerSection
+    actor: ActorSection
+    critic: CriticSection
+    algorithm: AlgorithmSection
+    num_threads: int = 2  # physics threads and torch threads (they never run at once)
+
+    def __post_init__(self) -> None:
+        if self.num_threads < 1:
+            raise ValueError(f"num_threads: expected >= 1, got {self.num_threads}")
+
+
+@dataclass(frozen=True, slots=True)
+class TrainConfig:
+    path: Path
+    name: str
+    robot_file: Path
+    robot: RobotConfig
+    seed: int
+    run_dir: Path
+    export_dir: Path
+    task: TaskConfig
+    runner: RunnerSection
+    actor: ActorSection
+    critic: CriticSection
+    algorithm: AlgorithmSection
+    num_threads: int
+
+    def rsl_rl_cfg(self) -> dict[str, Any]:
+        """The runner config rsl_rl's OnPolicyRunner takes (actor and critic both read the "policy" group)."""
+        return {
+            "num_steps_per_env": self.runner.num_steps_per_env,
+            "save_interval": self.runner.save_interval,
+            "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
+            "actor": to_builtin(self.actor),
+            "critic": to_builtin(self.critic),
+            "algorithm": {**to_builtin(self.algorithm), "rnd_cfg": None, "symmetry_cfg": None},
+            "check_for_nan": True,
+        }
+
+    def resolved(self) -> dict[str, Any]:
+        """Everything the run used, as plain data (written beside checkpoints and into the card)."""
+        return {"name": self.name, "config": str(self.path), "robot": str(self.robot_file), "seed": self.seed,
+                "num_threads": self.num_threads, "task": to_builtin(self.task), "runner": to_builtin(self.runner),
+                **self.rsl_rl_cfg()}
+
+
+def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
+    """Load a training config and its robot file. `overrides` replace top-level values (seed, run_dir,
+    export_dir) or runner values (max_iterations), and `num_envs` the task's, re-validated."""
+    path = Path(path).resolve()
+    try:
+        with path.open("rb") as fh:
+            raw = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such training config") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    if "max_push_force_n" in raw.get("task", {}):
+        raise ConfigError(f"{path} [task] max_push_force_n: the push bound is the robot file's max_push_force_n; "
+                          "remove it here")
+    raw.setdefault("task", {})["max_push_force_n"] = 0.0  # placeholder, replaced by the robot's bound below
+    for key in ("seed", "run_dir", "export_dir"):
+        if overrides.get(key) is not None:
+            raw[key] = overrides[key] if key == "seed" else str(Path(overrides[key]).resolve())
+    if overrides.get("max_iterations") is not None:
+        raw.setdefault("runner", {})["max_iterations"] = overrides["max_iterations"]
+    if overrides.get("num_envs") is not None:
+        raw["task"]["num_envs"] = overrides["num_envs"]
+    f = build(_TrainFile, raw, str(path))
+    robot_file = (path.parent / f.robot).resolve()
+    robot = load_robot_config(robot_file)
+    try:
+        task = dataclasses.replace(f.task, max_push_force_n=robot.max_push_force_n)
+    except ValueError as exc:
+        raise ConfigError(f"{path} [task]: {exc}") from None
+    return TrainConfig(path=path, name=f.name, robot_file=robot_file, robot=robot, seed=f.seed,
+                       run_dir=(path.parent / f.run_dir).resolve(), export_dir=(path.parent / f.export_dir).resolve(),
+                       task=task, runner=f.runner, actor=f.actor, critic=f.critic, algorithm=f.algorithm,
+                       num_threads=f.num_threads)

@@ -1,0 +1,116 @@
+"""A training checkpoint to the deployable files: TorchScript and ONNX, each with its contract, and a card.
+
+The exported network is rsl_rl's deterministic actor with its observation normaliser inside the graph,
+so the contract's observation is the raw legged_gym observation, exactly what the batch environment fed
+it. The contract is written from the training config (scales, clip, gains, action scale, period, command
+ranges), so a change there reaches the deployed files. `deploy.export.export_policy` computes each
+golden pair with the exported file and loads every contract back before this returns.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from deploy.export import export_policy, legged_gym_fields
+from deploy.training.config import TrainConfig
+from deploy.training.trainer import load_actor
+
+CARD = "CARD.md"
+EVAL_BEGIN, EVAL_END = "<!-- evaluation: written by locokit eval-policy -->", "<!-- end of evaluation -->"
+
+
+def task_contract_fields(cfg: TrainConfig) -> dict[str, Any]:
+    """The policy contract of a policy trained on `cfg.task` (legged_gym layout, the task's values)."""
+    t, r = cfg.task, cfg.robot
+    period = t.decimation * r.model.physics_dt_s
+    fields = legged_gym_fields(r.joint_names, r.default_joint_angles, kp=t.kp, kd=t.kd, action_scale=t.action_scale,
+                               control_period_s=period)
+    scales = {"base_lin_vel": t.lin_vel_scale, "base_ang_vel": t.ang_vel_scale, "commands": list(t.command_scales),
+              "dof_pos": t.dof_pos_scale, "dof_vel": t.dof_vel_scale}
+    for term in fields["observation"]["terms"]:
+        term["scale"] = scales.get(term["name"], term["scale"])
+    fields["observation"]["clip"] = t.clip_obs
+    fields["action"]["clip"] = t.clip_actions
+    fields["commands"] = {"lin_vel_x": list(t.lin_vel_x), "lin_vel_y": list(t.lin_vel_y),
+                          "ang_vel_z": list(t.ang_vel_z)}
+    return fields
+
+
+def checkpoint_infos(checkpoint: Path) -> dict[str, Any]:
+    return torch.load(str(checkpoint), weights_only=False, map_location="cpu").get("infos") or {}
+
+
+def export_checkpoint(cfg: TrainConfig, checkpoint: Path, out_dir: Path | None = None) -> dict[str, Path]:
+    """Write policy.pt/.toml, policy.onnx/_onnx.toml and CARD.md into `out_dir` (the config's export_dir)."""
+    out_dir = Path(out_dir or cfg.export_dir)
+    written = export_policy(load_actor(cfg, checkpoint), out_dir, contract_fields=task_contract_fields(cfg))
+    _write_card(cfg, Path(checkpoint), out_dir)
+    return written
+
+
+def _last_log_line(run_dir: Path, iteration: int) -> dict[str, Any]:
+    path = run_dir / "progress.jsonl"
+    if not path.is_file():
+        return {}
+    for line in reversed(path.read_text().splitlines()):
+        entry = json.loads(line)
+        if entry.get("iteration") == iteration:
+            return entry
+    return {}
+
+
+def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
+    infos = checkpoint_infos(checkpoint)
+    it = infos.get("iteration")
+    line = _last_log_line(cfg.run_dir, it) if it is not None else {}
+    try:
+        config = cfg.path.relative_to(Path.cwd())
+    except ValueError:
+        config = cfg.path
+    files = sorted(p for p in out_dir.iterdir() if p.suffix in (".pt", ".onnx", ".toml"))
+    sizes = ", ".join(f"`{p.name}` {p.stat().st_size / 1024:.0f} KiB" for p in files)
+    sha = hashlib.sha256(checkpoint.read_bytes()).hexdigest()[:16]
+    terms = "\n".join(f"| {k[4:]} | {v:+.4f} |" for k, v in line.items() if k.startswith("rew_"))
+    wall = infos.get("wall_time_s", 0.0)
+    lines = [
+        f"# {cfg.name}: {cfg.robot.name} on flat ground",
+        "",
+        f"Trained and exported by `locokit train-policy --config {config}` (seed {cfg.seed}); "
+        "`locokit eval-policy` wrote the evaluation below.",
+        "",
+        "| | |", "| --- | --- |",
+        f"| robot | `{cfg.robot_file.name}` ({cfg.robot.name}), push bound {cfg.robot.max_push_force_n:g} N |",
+        f"| seed | {cfg.seed} |",
+        f"| iterations | {it + 1 if it is not None else '?'} (checkpoint `{checkpoint.name}`, sha256 {sha}…) |",
+        f"| samples | {infos.get('samples', 0):,} policy steps ({cfg.task.num_envs} environments x "
+        f"{cfg.runner.num_steps_per_env} steps per iteration) |",
+        f"| wall time | {wall / 60:.1f} min of training on {cfg.num_threads} threads |",
+        f"| networks | actor {list(cfg.actor.hidden_dims)} / critic {list(cfg.critic.hidden_dims)} "
+        f"{cfg.actor.activation.upper()}, observation normaliser folded into the exported graph |",
+        f"| files | {sizes} |",
+        "",
+    ]
+    if line:
+        lines += [f"Final iteration: episode reward {line.get('mean_episode_reward') or 0:.2f}, episode length "
+                  f"{line.get('mean_episode_length_s') or 0:.1f} s of {cfg.task.episode_length_s:g}, action std "
+                  f"{line['action_std']:.2f}, {line['samples_per_s']:.0f} samples/s. Reward terms, per second of "
+                  "episode (scales x dt included):", "", "| term | value |", "| --- | --- |", terms, ""]
+    # A new export is a new network: an earlier evaluation no longer describes it, so none is kept.
+    (out_dir / CARD).write_text("\n".join(lines))
+
+
+def write_evaluation(card: Path, text: str) -> None:
+    """Put (or replace) the evaluation section of a card."""
+    old = card.read_text() if card.is_file() else ""
+    block = f"{EVAL_BEGIN}\n{text.rstrip()}\n{EVAL_END}"
+    if EVAL_BEGIN in old and EVAL_END in old:
+        start, end = old.index(EVAL_BEGIN), old.index(EVAL_END) + len(EVAL_END)
+        new = old[:start] + block + old[end:]
+    else:
+        new = old.rstrip() + "\n\n" + block + "\n"
+    card.write_text(new)

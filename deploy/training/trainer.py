@@ -1,0 +1,234 @@
+"""PPO training of a locomotion policy with rsl_rl on the batched MuJoCo environment.
+
+rsl_rl's `OnPolicyRunner` builds the networks, the PPO algorithm and the checkpoint format; the loop is
+the runner's own (act, step, process, returns, update), written out here so that the log is one JSON
+line per iteration (reward terms, episode length, samples/s, losses) under a progress bar, instead of the
+runner's 30-line console block and TensorBoard. Checkpoints are rsl_rl's, plus the random generators'
+state, so that `--resume` continues the same run: same networks, optimiser, iteration count and generators
+(the environments start fresh episodes).
+
+Run directory layout:
+    config.json         the resolved config
+    progress.jsonl      one line per iteration
+    model_<it>.pt       checkpoints (rsl_rl format)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import io
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rsl_rl.runners import OnPolicyRunner
+from tqdm import tqdm
+
+from bus.errors import ConfigError
+from deploy.training.config import TrainConfig
+from deploy.training.vec_env import RslVecEnv
+from sim_bridge.batch_env import BatchEnv
+
+
+@dataclass(frozen=True, slots=True)
+class TrainResult:
+    run_dir: Path
+    checkpoint: Path
+    iterations: int         # completed, in total (including those before a resume)
+    samples: int            # policy steps over all environments, in total
+    wall_time_s: float      # training time, in total
+    last: dict[str, Any]    # the final iteration's log line
+
+
+def make_env(cfg: TrainConfig) -> RslVecEnv:
+    r = cfg.robot
+    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles, cfg.task, seed=cfg.seed, nthread=cfg.num_threads)
+    return RslVecEnv(env, cfg.resolved())
+
+
+def make_runner(cfg: TrainConfig, env: RslVecEnv) -> tuple[OnPolicyRunner, str]:
+    """rsl_rl's runner with nothing logged by it; returns it and its printed model description."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):  # it prints the networks; they go to the run dir instead
+        runner = OnPolicyRunner(env, cfg.rsl_rl_cfg(), log_dir=None, device="cpu")
+    return runner, printed.getvalue()
+
+
+class _EpisodeStats:
+    """Per-iteration means over the episodes that finished in it (reward terms per second, as legged_gym)."""
+
+    def __init__(self, num_envs: int, dt: float) -> None:
+        self.dt = dt
+        self.reward_sum, self.length = np.zeros(num_envs), np.zeros(num_envs, dtype=np.int64)
+        self.clear()
+
+    def clear(self) -> None:
+        self.returns: list[np.ndarray] = []
+        self.lengths: list[np.ndarray] = []
+        self.terms: dict[str, list[np.ndarray]] = {}
+        self.step_rewards: list[float] = []
+        self.time_outs = 0
+
+    def add(self, rewards: np.ndarray, dones: np.ndarray, time_outs: np.ndarray, episode: dict) -> None:
+        self.reward_sum += rewards
+        self.length += 1
+        self.step_rewards.append(float(rewards.mean()))
+        done = np.flatnonzero(dones)
+        self.time_outs += int(time_outs.sum())
+        if len(done):
+            seconds = self.length[done] * self.dt
+            self.returns.append(self.reward_sum[done].copy())
+            self.lengths.append(self.length[done].copy())
+            self.reward_sum[done], self.length[done] = 0.0, 0
+            for k, v in episode.items():
+                self.terms.setdefault(k, []).append(v / seconds)
+
+    def summary(self) -> dict[str, Any]:
+        cat = (lambda xs: np.concatenate(xs) if xs else np.zeros(0))  # noqa: E731
+        returns, lengths = cat(self.returns), cat(self.lengths)
+        out: dict[str, Any] = {
+            "episodes": len(returns), "time_outs": self.time_outs,
+            "mean_step_reward": float(np.mean(self.step_rewards)) if self.step_rewards else math.nan,
+            "mean_episode_reward": float(returns.mean()) if len(returns) else None,
+            "mean_episode_length_s": float(lengths.mean() * self.dt) if len(lengths) else None,
+        }
+        # per-term reward per second of episode, over the episodes that finished this iteration
+        out.update({f"rew_{k}": float(cat(v).mean()) for k, v in sorted(self.terms.items()) if cat(v).size})
+        return out
+
+
+def _rng_state(env: RslVecEnv) -> dict[str, Any]:
+    return {"numpy": env.env.rng.bit_generator.state, "torch": torch.get_rng_state()}
+
+
+def _restore_rng(env: RslVecEnv, state: dict[str, Any] | None) -> None:
+    if state:
+        env.env.rng.bit_generator.state = state["numpy"]
+        torch.set_rng_state(state["torch"])
+
+
+def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True,
+          echo: Callable[[str], None] | None = None) -> TrainResult:
+    """Train `cfg.runner.max_iterations` iterations (from a checkpoint's iteration + 1 with `resume`).
+
+    Writes the run directory described in the module docstring; returns the final checkpoint.
+    """
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.num_threads)
+    env = make_env(cfg)
+    runner, description = make_runner(cfg, env)
+    alg = runner.alg
+    run_dir = cfg.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "model.txt").write_text(description)
+    log_path = run_dir / "progress.jsonl"
+
+    start_it, samples0, wall0 = 0, 0, 0.0
+    if resume is not None:
+        if not Path(resume).is_file():
+            raise ConfigError(f"--resume: no such checkpoint {resume}")
+        infos = runner.load(str(resume)) or {}
+        if infos.get("config_name") not in (None, cfg.name):
+            raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {cfg.name!r}")
+        _restore_rng(env, infos.get("rng"))
+        start_it = int(infos.get("iteration", runner.current_learning_iteration)) + 1
+        samples0, wall0 = int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0))
+        _truncate_log(log_path, start_it)
+    else:
+        log_path.write_text("")
+        if cfg.runner.init_at_random_ep_len:
+            env.env.episode_length[:] = env.env.rng.integers(0, env.max_episode_length, env.num_envs)
+    (run_dir / "config.json").write_text(json.dumps(cfg.resolved(), indent=2, default=str))
+
+    total_it = cfg.runner.max_iterations
+    if start_it >= total_it:
+        raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
+                          "leaves nothing to train (raise --max-iterations)")
+    per_iter = cfg.runner.num_steps_per_env * env.num_envs
+    stats = _EpisodeStats(env.num_envs, env.env.dt)
+    echo = echo or tqdm.write
+    obs = env.get_observations()
+    alg.train_mode()
+    samples, wall = samples0, wall0
+    line: dict[str, Any] = {}
+    checkpoint = Path(resume) if resume is not None else run_dir / "model_0.pt"
+    bar = tqdm(total=total_it, initial=start_it, disable=not progress, unit="it", dynamic_ncols=True,
+               desc=cfg.name)
+    try:
+        for it in range(start_it, total_it):
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                for _ in range(cfg.runner.num_steps_per_env):
+                    actions = alg.act(obs)
+                    obs, rewards, dones, extras = env.step(actions)
+                    alg.process_env_step(obs, rewards, dones, extras)
+                    stats.add(rewards.numpy(), dones.numpy(), extras["time_outs"].numpy(), env.last_episode)
+                t1 = time.perf_counter()
+                alg.compute_returns(obs)
+            losses = alg.update()
+            t2 = time.perf_counter()
+            samples += per_iter
+            wall += t2 - t0
+            line = {"iteration": it, "samples": samples, "wall_time_s": round(wall, 3),
+                    "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
+                    "samples_per_s": round(per_iter / (t2 - t0), 1), **stats.summary(),
+                    **{f"loss_{k}": float(v) for k, v in losses.items()},
+                    "learning_rate": float(alg.learning_rate),
+                    "action_std": float(alg.get_policy().output_std.detach().mean())}
+            stats.clear()
+            with log_path.open("a") as fh:
+                fh.write(json.dumps(line) + "\n")
+            bar.update(1)
+            bar.set_postfix(rew=_fmt(line["mean_episode_reward"]), len_s=_fmt(line["mean_episode_length_s"]),
+                            sps=f"{line['samples_per_s']:.0f}", refresh=False)
+            if it % cfg.runner.log_interval == 0 or it == total_it - 1:
+                echo(format_line(line))
+            if it % cfg.runner.save_interval == 0 or it == total_it - 1:
+                checkpoint = run_dir / f"model_{it}.pt"
+                runner.current_learning_iteration = it
+                runner.save(str(checkpoint), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
+                                                    "config_name": cfg.name, "rng": _rng_state(env)})
+    finally:
+        bar.close()
+    return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=total_it, samples=samples,
+                       wall_time_s=wall, last=line)
+
+
+def _truncate_log(path: Path, start_it: int) -> None:
+    """Drop log lines from `start_it` on: a resume from an earlier checkpoint rewrites them."""
+    if path.is_file():
+        kept = [ln for ln in path.read_text().splitlines() if json.loads(ln)["iteration"] < start_it]
+        path.write_text("".join(f"{ln}\n" for ln in kept))
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def format_line(line: dict[str, Any]) -> str:
+    terms = " ".join(f"{k[4:]} {v:+.3f}" for k, v in line.items() if k.startswith("rew_"))
+    return (f"it {line['iteration']:5d}  {line['samples'] / 1e6:6.2f}M samples  {line['wall_time_s']:7.0f} s  "
+            f"{line['samples_per_s']:6.0f}/s  episode reward {_fmt(line['mean_episode_reward'])} "
+            f"length {_fmt(line['mean_episode_length_s'])} s  std {line['action_std']:.2f}  | {terms}")
+
+
+def load_actor(cfg: TrainConfig, checkpoint: Path) -> torch.nn.Module:
+    """The deterministic actor of a checkpoint (observation normaliser included), as rsl_rl exports it."""
+    if not Path(checkpoint).is_file():
+        raise ConfigError(f"checkpoint: no such file {checkpoint}")
+    small = _replace_num_envs(cfg, 1)
+    env = make_env(small)
+    runner, _ = make_runner(small, env)
+    runner.load(str(checkpoint), load_cfg={"actor": True})
+    return runner.alg.get_policy().as_jit().eval()
+
+
+def _replace_num_envs(cfg: TrainConfig, num_envs: int) -> TrainConfig:
+    return dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, num_envs=num_envs))

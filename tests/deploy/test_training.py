@@ -1,0 +1,131 @@
+"""Training with rsl_rl on the batch environment: the config, a smoke run that learns, resume, export."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from bus.errors import ConfigError
+from deploy.policy import load_policy
+from deploy.training.config import load_train_config
+from deploy.training.export import export_checkpoint
+from deploy.training.trainer import load_actor, make_env, train
+
+A1_TRAIN = Path("configs/train/a1_flat.toml")
+ANYMAL_TRAIN = Path("configs/train/anymal_c_flat.toml")
+
+
+def smoke_config(run_dir: Path, *, iterations: int = 15, learning_rate: float = 1e-3, schedule: str = "adaptive"):
+    """64 A1s, plain rewards (not clipped at 0, so penalties show learning early), every episode from 0."""
+    cfg = load_train_config(A1_TRAIN, num_envs=64, max_iterations=iterations, run_dir=run_dir,
+                            export_dir=run_dir / "export")
+    return dataclasses.replace(
+        cfg, num_threads=1,
+        runner=dataclasses.replace(cfg.runner, save_interval=5, init_at_random_ep_len=False),
+        task=dataclasses.replace(cfg.task, only_positive_rewards=False),
+        algorithm=dataclasses.replace(cfg.algorithm, learning_rate=learning_rate, schedule=schedule))
+
+
+def step_rewards(run_dir: Path) -> np.ndarray:
+    return np.array([json.loads(line)["mean_step_reward"] for line in (run_dir / "progress.jsonl").open()])
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run_dir = tmp_path_factory.mktemp("smoke")
+    train(smoke_config(run_dir), progress=False, echo=lambda s: None)
+    return run_dir
+
+
+def test_the_committed_configs_load_with_the_robots_push_bounds() -> None:
+    a1, anymal = load_train_config(A1_TRAIN), load_train_config(ANYMAL_TRAIN)
+    assert (a1.task.max_push_force_n, anymal.task.max_push_force_n) == (25.0, 100.0)
+    assert (a1.task.kp, a1.task.kd, a1.task.action_scale) == (20.0, 0.5, 0.25)
+    assert (anymal.task.kp, anymal.task.kd, anymal.task.action_scale) == (80.0, 2.0, 0.5)
+    cfg = a1.rsl_rl_cfg()
+    assert cfg["algorithm"]["class_name"] == "PPO" and cfg["actor"]["distribution_cfg"]["init_std"] == 1.0
+
+
+@pytest.mark.parametrize(("edit", "message"), [
+    (lambda t: t.replace("desired_kl = 0.01\n", ""), "missing required field 'desired_kl'"),
+    (lambda t: t.replace("num_envs = 1024", "num_envs = 1024\nmax_push_force_n = 50.0"), "robot file's max_push_"),
+    (lambda t: t.replace("num_envs = 1024", "num_envs = 0"), "num_envs=0"),
+    (lambda t: t.replace("clip_param = 0.2", "clip_param = 0.2\nclip = 1"), "unknown key(s) ['clip']"),
+    (lambda t: t.replace('activation = "elu"', 'activation = "elo"', 1), "expected one of"),
+])
+def test_a_bad_training_config_is_refused_naming_the_key(tmp_path: Path, edit, message: str) -> None:
+    bad = tmp_path / "train" / "bad.toml"
+    bad.parent.mkdir()
+    (tmp_path / "robots").symlink_to(Path("configs/robots").resolve())
+    bad.write_text(edit(A1_TRAIN.read_text()))
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        load_train_config(bad)
+
+
+def test_a_short_run_learns_more_than_the_same_run_without_updates(trained: Path, tmp_path: Path) -> None:
+    frozen = tmp_path / "frozen"
+    train(smoke_config(frozen, learning_rate=1e-12, schedule="fixed"), progress=False, echo=lambda s: None)
+    learned, still = step_rewards(trained), step_rewards(frozen)
+    assert len(learned) == len(still) == 15
+    # the first iterations hold the reset transient; after it the frozen policy's reward stays flat
+    assert learned[-5:].mean() > still[-5:].mean() + 0.1 * abs(still[-5:].mean())
+    assert learned[-5:].mean() > learned[2:5].mean()
+
+
+def test_every_iteration_logs_reward_terms_episode_length_and_samples_per_second(trained: Path) -> None:
+    lines = [json.loads(line) for line in (trained / "progress.jsonl").open()]
+    assert [e["iteration"] for e in lines] == list(range(15))
+    assert [e["samples"] for e in lines] == [64 * 24 * (i + 1) for i in range(15)]
+    last = lines[-1]
+    for key in ("samples_per_s", "mean_episode_length_s", "rew_tracking_lin_vel", "rew_torques", "loss_surrogate",
+                "action_std", "learning_rate"):
+        assert key in last, key
+    assert all(e["samples_per_s"] > 0 for e in lines)
+    assert sorted(p.name for p in trained.glob("model_*.pt")) == ["model_0.pt", "model_10.pt", "model_14.pt",
+                                                                  "model_5.pt"]
+
+
+def test_resume_continues_the_run_from_the_checkpoint(trained: Path, tmp_path: Path) -> None:
+    run = tmp_path / "resumed"
+    run.mkdir()
+    (run / "progress.jsonl").write_text("".join(ln for ln in (trained / "progress.jsonl").open()
+                                                if json.loads(ln)["iteration"] <= 12))
+    cfg = smoke_config(run, iterations=13)
+    before = load_actor(cfg, trained / "model_10.pt").state_dict()
+    result = train(cfg, resume=trained / "model_10.pt", progress=False, echo=lambda s: None)
+    lines = [json.loads(line) for line in (run / "progress.jsonl").open()]
+    assert [e["iteration"] for e in lines] == list(range(13))  # 11, 12 rewritten by the resumed run
+    assert lines[11]["samples"] == 64 * 24 * 12
+    assert result.iterations == 13 and result.checkpoint == run / "model_12.pt"
+    after = load_actor(cfg, result.checkpoint).state_dict()
+    assert any(not torch.equal(before[k], after[k]) for k in before)  # it trained on from there
+
+
+def test_resume_past_the_end_is_refused(trained: Path, tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="leaves nothing to train"):
+        train(smoke_config(tmp_path, iterations=10), resume=trained / "model_14.pt", progress=False)
+
+
+def test_exported_files_reproduce_the_trained_network(trained: Path) -> None:
+    cfg = smoke_config(trained)
+    written = export_checkpoint(cfg, trained / "model_14.pt")
+    actor = load_actor(cfg, trained / "model_14.pt")
+    env = make_env(dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, num_envs=16)))
+    obs = env.get_observations()["policy"]
+    for _ in range(20):  # observations the policy meets, not only the golden one
+        obs, *_ = env.step(actor(obs))
+        obs = obs["policy"]
+    with torch.inference_mode():
+        expected = actor(obs).numpy()
+    for fmt, contract in written.items():
+        policy = load_policy(contract, cfg.robot.joint_names, 0.02)
+        got = np.stack([policy.act(o.astype(np.float32)) for o in obs.numpy()])
+        assert np.max(np.abs(got - expected)) < 1e-5, fmt
+    card = (cfg.export_dir / "CARD.md").read_text()
+    assert "seed 1" in card and "15 (checkpoint `model_14.pt`" in card and "tracking_lin_vel" in card
