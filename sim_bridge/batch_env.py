@@ -92,10 +92,11 @@ class TaskConfig:
     push_robots: bool = True
     push_interval_s: float = 15.0  # every environment at once, as legged_gym
     max_push_vel_xy: float = 1.0  # m/s: base xy velocity set to U(-max, max)
-    # Force pushes: each environment on its own clock; a horizontal force of U(0, max) N in a random direction
-    # on the base body for push_force_duration_s, next one U(0.5, 1.5) x push_force_interval_s later.
+    # Force pushes: each environment on its own clock; a horizontal force of U(0, max) N in a random world
+    # direction on the base body, held U(push_force_duration_s) seconds (from impacts to the paper's constant
+    # pushes), the next one U(0.5, 1.5) x push_force_interval_s after it ends.
     max_push_force_n: float = 25.0
-    push_force_duration_s: float = 0.2
+    push_force_duration_s: tuple[float, float] = (0.2, 0.2)
     push_force_interval_s: float = 5.0
     reset_base_vel: float = 0.5  # legged_gym: base linear and angular velocity U(-0.5, 0.5) at reset
 
@@ -103,7 +104,8 @@ class TaskConfig:
         checks = {"num_envs": self.num_envs >= 1, "decimation": self.decimation >= 1,
                   "episode_length_s": self.episode_length_s > 0, "resampling_time_s": self.resampling_time_s > 0,
                   "push_interval_s": self.push_interval_s > 0, "push_force_interval_s": self.push_force_interval_s > 0,
-                  "push_force_duration_s": self.push_force_duration_s >= 0, "tracking_sigma": self.tracking_sigma > 0,
+                  "push_force_duration_s": 0 <= self.push_force_duration_s[0] <= self.push_force_duration_s[1],
+                  "tracking_sigma": self.tracking_sigma > 0,
                   "soft_dof_pos_limit": 0 < self.soft_dof_pos_limit <= 1,
                   "max_push_force_n": self.max_push_force_n >= 0}
         if bad := [k for k, ok in checks.items() if not ok]:
@@ -188,8 +190,9 @@ class BatchEnv:
         self.feet_air_time, self.last_contacts = np.zeros((n, 4)), np.zeros((n, 4), dtype=bool)
         self.episode_length = np.zeros(n, dtype=np.int64)
         self.episode_sums = {k: np.zeros(n) for k in self._scales}
+        self.step_terms: dict[str, np.ndarray] = {}  # the last step's scaled terms, (num_envs,) each
         self.common_step_counter = 0
-        self._force_steps = round(t.push_force_duration_s / self.dt)
+        self._force_steps = tuple(round(d / self.dt) for d in t.push_force_duration_s)  # (min, max) policy steps
         self._force_left = np.zeros(n, dtype=np.int64)  # policy steps the current force push still lasts
         self._force_next = np.zeros(n, dtype=np.int64)  # policy steps to the next force push
         self._force = np.zeros((n, 3))
@@ -252,7 +255,8 @@ class BatchEnv:
         """Apply (num_envs, 12) actions for one policy step (decimation physics steps, PD every step).
 
         Returns obs (num_envs, 48) float32, rewards (num_envs,), dones (num_envs,) bool, and info with
-        "time_outs" (num_envs,) bool and "episode": term -> (n_done,) reward sums of the envs that finished.
+        "time_outs" (num_envs,) bool, "terms": term -> (num_envs,) this step's scaled values, and "episode":
+        term -> (n_done,) reward sums of the envs that finished.
         """
         t = self.task
         self.actions = np.clip(np.asarray(actions, dtype=np.float64), -t.clip_actions, t.clip_actions)
@@ -274,7 +278,8 @@ class BatchEnv:
         dones = base_contact | time_outs
         rewards = self._compute_rewards()
         done_ids = np.flatnonzero(dones)
-        info = {"time_outs": time_outs, "episode": {k: s[done_ids].copy() for k, s in self.episode_sums.items()}}
+        info = {"time_outs": time_outs, "terms": self.step_terms,
+                "episode": {k: s[done_ids].copy() for k, s in self.episode_sums.items()}}
         self.last_actions[:] = self.actions
         self.last_dof_vel[:] = self.qvel[:, self._dadr]
         self.reset_idx(done_ids)
@@ -284,7 +289,7 @@ class BatchEnv:
         t = self.task
         if t.push_robots and self.common_step_counter % self._push_steps == 0 and self.common_step_counter > 0:
             self.qvel[:, 0:2] = self.rng.uniform(-t.max_push_vel_xy, t.max_push_vel_xy, (self.num_envs, 2))
-        if t.max_push_force_n <= 0 or self._force_steps == 0:
+        if t.max_push_force_n <= 0 or self._force_steps[1] == 0:
             return
         self._force_next -= 1
         start = np.flatnonzero(self._force_next <= 0)
@@ -292,8 +297,9 @@ class BatchEnv:
             heading = self.rng.uniform(-math.pi, math.pi, len(start))
             magnitude = self.rng.uniform(0.0, t.max_push_force_n, len(start))
             self._force[start] = np.stack([np.cos(heading), np.sin(heading), 0 * heading], axis=1) * magnitude[:, None]
-            self._force_left[start] = self._force_steps
-            self._force_next[start] = self._force_interval(len(start)) + self._force_steps
+            steps = self.rng.integers(self._force_steps[0], self._force_steps[1] + 1, len(start))
+            self._force_left[start] = steps
+            self._force_next[start] = self._force_interval(len(start)) + steps
         active = self._force_left > 0
         wrench = self.xfrc[:, self.built.base_body_id]
         wrench[:, :3] = np.where(active[:, None], self._force, 0.0)
@@ -336,6 +342,7 @@ class BatchEnv:
             term = REWARDS[name](inputs) * scale
             total += term
             self.episode_sums[name] += term
+            self.step_terms[name] = term
         if self.task.only_positive_rewards:
             np.maximum(total, 0.0, out=total)
         return total

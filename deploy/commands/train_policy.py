@@ -36,7 +36,10 @@ def main(argv: list[str]) -> int:
                             max_iterations=args.max_iterations, num_envs=args.num_envs)
     from deploy.training.trainer import train  # torch and rsl_rl load only once the config is good
 
-    result = train(cfg, resume=args.resume, progress=not args.no_progress)
+    try:
+        result = train(cfg, resume=args.resume, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        return 130  # the trainer has saved a checkpoint and said where
     print(f"locokit train-policy: {result.iterations} iterations, {result.samples:,} samples, "
           f"{result.wall_time_s / 60:.1f} min; checkpoint {result.checkpoint}")
     if not args.no_export:

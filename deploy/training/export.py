@@ -98,8 +98,8 @@ def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
     if line:
         lines += [f"Final iteration: episode reward {line.get('mean_episode_reward') or 0:.2f}, episode length "
                   f"{line.get('mean_episode_length_s') or 0:.1f} s of {cfg.task.episode_length_s:g}, action std "
-                  f"{line['action_std']:.2f}, {line['samples_per_s']:.0f} samples/s. Reward terms, per second of "
-                  "episode (scales x dt included):", "", "| term | value |", "| --- | --- |", terms, ""]
+                  f"{line['action_std']:.2f}, {line['samples_per_s']:.0f} samples/s. Reward terms per second "
+                  "(scales x dt included):", "", "| term | value |", "| --- | --- |", terms, ""]
     # A new export is a new network: an earlier evaluation no longer describes it, so none is kept.
     (out_dir / CARD).write_text("\n".join(lines))
 

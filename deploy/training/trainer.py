@@ -61,8 +61,9 @@ def make_runner(cfg: TrainConfig, env: RslVecEnv) -> tuple[OnPolicyRunner, str]:
     return runner, printed.getvalue()
 
 
-class _EpisodeStats:
-    """Per-iteration means over the episodes that finished in it (reward terms per second, as legged_gym)."""
+class _IterationStats:
+    """Per-iteration means: reward terms per second over every environment and step (scale and dt included);
+    return and length over the episodes that ended in the iteration."""
 
     def __init__(self, num_envs: int, dt: float) -> None:
         self.dt = dt
@@ -72,36 +73,34 @@ class _EpisodeStats:
     def clear(self) -> None:
         self.returns: list[np.ndarray] = []
         self.lengths: list[np.ndarray] = []
-        self.terms: dict[str, list[np.ndarray]] = {}
+        self.terms: dict[str, float] = {}
         self.step_rewards: list[float] = []
         self.time_outs = 0
 
-    def add(self, rewards: np.ndarray, dones: np.ndarray, time_outs: np.ndarray, episode: dict) -> None:
+    def add(self, rewards: np.ndarray, dones: np.ndarray, time_outs: np.ndarray, terms: dict) -> None:
         self.reward_sum += rewards
         self.length += 1
         self.step_rewards.append(float(rewards.mean()))
+        for k, v in terms.items():
+            self.terms[k] = self.terms.get(k, 0.0) + float(v.mean())
         done = np.flatnonzero(dones)
         self.time_outs += int(time_outs.sum())
         if len(done):
-            seconds = self.length[done] * self.dt
             self.returns.append(self.reward_sum[done].copy())
             self.lengths.append(self.length[done].copy())
             self.reward_sum[done], self.length[done] = 0.0, 0
-            for k, v in episode.items():
-                self.terms.setdefault(k, []).append(v / seconds)
 
     def summary(self) -> dict[str, Any]:
-        cat = (lambda xs: np.concatenate(xs) if xs else np.zeros(0))  # noqa: E731
-        returns, lengths = cat(self.returns), cat(self.lengths)
-        out: dict[str, Any] = {
+        returns = np.concatenate(self.returns) if self.returns else np.zeros(0)
+        lengths = np.concatenate(self.lengths) if self.lengths else np.zeros(0)
+        seconds = len(self.step_rewards) * self.dt
+        return {
             "episodes": len(returns), "time_outs": self.time_outs,
             "mean_step_reward": float(np.mean(self.step_rewards)) if self.step_rewards else math.nan,
             "mean_episode_reward": float(returns.mean()) if len(returns) else None,
             "mean_episode_length_s": float(lengths.mean() * self.dt) if len(lengths) else None,
+            **{f"rew_{k}": v / seconds for k, v in sorted(self.terms.items())},
         }
-        # per-term reward per second of episode, over the episodes that finished this iteration
-        out.update({f"rew_{k}": float(cat(v).mean()) for k, v in sorted(self.terms.items()) if cat(v).size})
-        return out
 
 
 def _rng_state(env: RslVecEnv) -> dict[str, Any]:
@@ -152,15 +151,23 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
                           "leaves nothing to train (raise --max-iterations)")
     per_iter = cfg.runner.num_steps_per_env * env.num_envs
-    stats = _EpisodeStats(env.num_envs, env.env.dt)
+    stats = _IterationStats(env.num_envs, env.env.dt)
     echo = echo or tqdm.write
     obs = env.get_observations()
     alg.train_mode()
     samples, wall = samples0, wall0
     line: dict[str, Any] = {}
-    checkpoint = Path(resume) if resume is not None else run_dir / "model_0.pt"
+    checkpoint: Path | None = Path(resume) if resume is not None else None
     bar = tqdm(total=total_it, initial=start_it, disable=not progress, unit="it", dynamic_ncols=True,
                desc=cfg.name)
+
+    def save(it: int) -> Path:
+        path = run_dir / f"model_{it}.pt"
+        runner.current_learning_iteration = it
+        runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
+                                      "config_name": cfg.name, "rng": _rng_state(env)})
+        return path
+
     try:
         for it in range(start_it, total_it):
             t0 = time.perf_counter()
@@ -169,7 +176,7 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
                     actions = alg.act(obs)
                     obs, rewards, dones, extras = env.step(actions)
                     alg.process_env_step(obs, rewards, dones, extras)
-                    stats.add(rewards.numpy(), dones.numpy(), extras["time_outs"].numpy(), env.last_episode)
+                    stats.add(rewards.numpy(), dones.numpy(), extras["time_outs"].numpy(), env.last_terms)
                 t1 = time.perf_counter()
                 alg.compute_returns(obs)
             losses = alg.update()
@@ -191,10 +198,12 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
             if it % cfg.runner.log_interval == 0 or it == total_it - 1:
                 echo(format_line(line))
             if it % cfg.runner.save_interval == 0 or it == total_it - 1:
-                checkpoint = run_dir / f"model_{it}.pt"
-                runner.current_learning_iteration = it
-                runner.save(str(checkpoint), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
-                                                    "config_name": cfg.name, "rng": _rng_state(env)})
+                checkpoint = save(it)
+    except KeyboardInterrupt:  # keep what was learned: a checkpoint of the last finished iteration
+        if line and checkpoint != run_dir / f"model_{line['iteration']}.pt":  # not saved yet
+            checkpoint = save(line["iteration"])
+        echo(f"interrupted; last checkpoint {checkpoint} (continue with --resume {checkpoint})")
+        raise
     finally:
         bar.close()
     return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=total_it, samples=samples,

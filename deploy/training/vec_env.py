@@ -1,8 +1,8 @@
 """`sim_bridge.batch_env.BatchEnv` as an `rsl_rl.env.VecEnv`: numpy in the environment, torch at the seam.
 
 Observations are one group, "policy" (legged_gym's 48 values), read by both actor and critic. The step's
-per-term reward sums of finished episodes are kept on `last_episode` for the trainer's log rather than
-handed to rsl_rl's own logger, which the trainer does not use.
+scaled reward terms are kept on `last_terms` for the trainer's log rather than handed to rsl_rl's own
+logger, which the trainer does not use.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ class RslVecEnv(VecEnv):
         self.max_episode_length = env.max_episode_length
         self.device = "cpu"
         self.cfg = cfg
-        self.last_episode: dict[str, np.ndarray] = {}
+        self.last_terms: dict[str, np.ndarray] = {}
         self._obs = self._wrap(env.reset())
 
     @property
@@ -43,6 +43,6 @@ class RslVecEnv(VecEnv):
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         obs, rewards, dones, info = self.env.step(actions.detach().cpu().numpy())
         self._obs = self._wrap(obs)
-        self.last_episode = info["episode"]
+        self.last_terms = info["terms"]
         extras = {"time_outs": torch.from_numpy(info["time_outs"])}
         return self._obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras

@@ -22,13 +22,14 @@ ANYMAL_TRAIN = Path("configs/train/anymal_c_flat.toml")
 
 
 def smoke_config(run_dir: Path, *, iterations: int = 15, learning_rate: float = 1e-3, schedule: str = "adaptive"):
-    """64 A1s, plain rewards (not clipped at 0, so penalties show learning early), every episode from 0."""
+    """64 A1s, plain rewards (not clipped at 0, so penalties show learning early), no pushes, episodes from 0."""
     cfg = load_train_config(A1_TRAIN, num_envs=64, max_iterations=iterations, run_dir=run_dir,
                             export_dir=run_dir / "export")
     return dataclasses.replace(
         cfg, num_threads=1,
         runner=dataclasses.replace(cfg.runner, save_interval=5, init_at_random_ep_len=False),
-        task=dataclasses.replace(cfg.task, only_positive_rewards=False),
+        task=dataclasses.replace(cfg.task, only_positive_rewards=False, push_robots=False,
+                                 push_force_duration_s=(0.0, 0.0)),
         algorithm=dataclasses.replace(cfg.algorithm, learning_rate=learning_rate, schedule=schedule))
 
 
@@ -129,3 +130,17 @@ def test_exported_files_reproduce_the_trained_network(trained: Path) -> None:
         assert np.max(np.abs(got - expected)) < 1e-5, fmt
     card = (cfg.export_dir / "CARD.md").read_text()
     assert "seed 1" in card and "15 (checkpoint `model_14.pt`" in card and "tracking_lin_vel" in card
+
+
+def test_ctrl_c_keeps_a_checkpoint_of_the_last_finished_iteration(tmp_path: Path) -> None:
+    said: list[str] = []
+
+    def echo(text: str) -> None:  # the console line of iteration 10 comes before its checkpoint
+        said.append(text)
+        if len(said) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        train(smoke_config(tmp_path, iterations=15), progress=False, echo=echo)
+    assert torch.load(tmp_path / "model_10.pt", weights_only=False)["infos"]["iteration"] == 10
+    assert "--resume" in said[-1] and "model_10.pt" in said[-1]
