@@ -1,21 +1,23 @@
 #!/usr/bin/env bash
-# The main job on the embedded default, the A1 in MuJoCo, headless:
+# The main job on the embedded default, the A1 in MuJoCo, headless, walking its trained policy
+# (configs/a1_sim.toml [daemon] policy) at 0.4 m/s forward:
 #   1. 20 s in lockstep (simulated time, one process);
 #   2. 20 s in real time: `locokit sim` and the daemon as two processes over Zenoh on loopback.
-# Each prints what happened. Extra arguments go to both `locokit run` calls (e.g. --policy P --twist 0.4,0,0).
+# Each prints what happened. Extra arguments go to both `locokit run` calls and win over these
+# (e.g. --twist 0,0,0.5, or --mode stand).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 LOCOKIT=.venv/bin/locokit
 mkdir -p out
-echo "== lockstep: the A1 in MuJoCo, 20 s of simulated time =="
-$LOCOKIT run --config configs/a1_sim.toml --lockstep --duration 20 --summary-json out/main_lockstep.json "$@"
+echo "== lockstep: the A1 in MuJoCo walking at 0.4 m/s, 20 s of simulated time =="
+$LOCOKIT run --config configs/a1_sim.toml --lockstep --duration 20 --twist 0.4,0,0 --summary-json out/main_lockstep.json "$@"
 echo
 echo "== real time: locokit sim + locokit run over Zenoh, 20 s =="
 $LOCOKIT sim --config configs/a1_sim.toml --duration 40 --report-json out/main_sim.json > out/main_sim.log 2>&1 &
 sim_pid=$!
 trap 'kill $sim_pid 2>/dev/null || true' EXIT
-$LOCOKIT run --config configs/a1_sim.toml --duration 20 --summary-json out/main_realtime.json "$@"
+$LOCOKIT run --config configs/a1_sim.toml --duration 20 --twist 0.4,0,0 --summary-json out/main_realtime.json "$@"
 kill -TERM $sim_pid 2>/dev/null || true   # the sim stops cleanly and prints its report
 wait $sim_pid 2>/dev/null || true
 cat out/main_sim.log

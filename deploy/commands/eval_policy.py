@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from bus.errors import ConfigError
 from deploy.commands import add_config_argument
 from deploy.config import load_run_config
 from deploy.policy_eval import EvalSettings, evaluate
@@ -62,6 +63,11 @@ def main(argv: list[str]) -> int:
     cfg = load_run_config(args.config, policy=args.policy)
     if cfg.policy_path is None:
         raise SystemExit("locokit eval-policy: needs a policy (--policy, or [daemon] policy in the config)")
+    for path in (args.json, args.card):  # refuse now, not after an hour of trials
+        if path is not None and not path.parent.is_dir():
+            raise ConfigError(f"{path}: no such directory {path.parent}")
+    if args.card is not None and not args.card.is_file():
+        raise ConfigError(f"--card {args.card}: no such card (export-policy writes one)")
     settings = EvalSettings(push_trials=args.push_trials, seed=args.seed)
     results = evaluate(cfg, args.suite, settings, jobs=args.jobs)
     text = format_results(results)
