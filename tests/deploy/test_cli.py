@@ -40,17 +40,18 @@ def test_lockstep_run_writes_a_summary_and_a_log_that_reads_back(tmp_path):
             decode(message_type(channel.topic), message.data)  # every record decodes
     for topic in ("sensors", "truth", "state", "joint_command", "status"):
         assert counts[f"locokit/a1/{topic}"] == 150, topic
-    assert counts["locokit/a1/events"] == 1
+    assert counts["locokit/a1/events"] == 2  # idle -> stand, stand -> walk (the config's trained policy)
     assert json.loads(meta["locokit"]["config"])["robot_id"] == "a1"
     assert s["log_messages"] == sum(counts.values())
 
 
 def test_help_explains_every_command():
-    for command in ("run", "sim"):
+    commands = ("run", "sim", "train-policy", "export-policy", "eval-policy")
+    for command in commands:
         r = _locokit(command, "--help")
         assert r.returncode == 0 and "--config" in r.stdout
     r = _locokit("--help")
-    assert "run" in r.stdout and "sim" in r.stdout
+    assert all(c in r.stdout for c in commands)
 
 
 def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
@@ -59,7 +60,9 @@ def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
     r = _locokit("run", "--config", str(bad), "--lockstep", "--duration", "1")
     assert r.returncode == 2
     assert "ConfigError" in r.stderr and "unknown key(s) ['rate']" in r.stderr
-    r = _locokit("run", "--config", "configs/a1_sim.toml", "--lockstep", "--mode", "walk")
+    stand_only = tmp_path / "stand_only.toml"
+    stand_only.write_text(f'robot = "{ROOT / "configs/robots/a1.toml"}"\nrobot_id = "a1"\n')
+    r = _locokit("run", "--config", str(stand_only), "--lockstep", "--mode", "walk")
     assert r.returncode == 2 and "walk needs a policy" in r.stderr
     r = _locokit("run", "--config", "configs/a1_sim.toml", "--lockstep", "--policy", str(tmp_path / "none.toml"))
     assert r.returncode == 2 and "no such contract file" in r.stderr

@@ -24,6 +24,7 @@ def test_daemon_and_sim_process_stand_the_a1_over_zenoh(tmp_path):
     port = _free_port()
     text = (ROOT / "configs" / "a1_sim.toml").read_text()
     text = text.replace('robot = "robots/a1.toml"', f'robot = "{ROOT / "configs" / "robots" / "a1.toml"}"')
+    text = text.replace('policy = "policies/', f'policy = "{ROOT / "configs" / "policies"}/')
     cfg_path = tmp_path / "a1_rt.toml"
     cfg_path.write_text(text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}"))
     report = tmp_path / "sim.json"
@@ -31,7 +32,7 @@ def test_daemon_and_sim_process_stand_the_a1_over_zenoh(tmp_path):
                             "--report-json", str(report)], cwd=ROOT, stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True)
     try:
-        s = run_daemon(load_run_config(cfg_path), lockstep=False, duration_s=4.5)
+        s = run_daemon(load_run_config(cfg_path), lockstep=False, duration_s=4.5, mode="stand")
     finally:
         sim.terminate()
         _, err = sim.communicate(timeout=20)

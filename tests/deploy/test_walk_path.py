@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,7 @@ def test_twist_is_clamped_to_the_policy_command_ranges(contracts):
 
 def test_walk_without_a_policy_is_refused_before_anything_moves():
     cfg = load_run_config(A1)
+    cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, policy=""))
     stack = build_stack(cfg, lockstep=True, seed=0)
     try:
         with pytest.raises(ConfigError, match="walk needs a policy"):
