@@ -6,7 +6,10 @@ deadlines. Baseline in the same run: the bare wall clock (absolute deadlines, no
 period error is what the machine itself allows. Targets (issue 2): over 5 minutes, period
 error p99 <= 1 ms, compute p99 <= 2 ms, no missed deadline on an otherwise idle machine.
 
-    .venv/bin/python bench/loop_timing.py [--duration 300] [--policy CONTRACT]
+    .venv/bin/python bench/loop_timing.py [--duration 300] [--policy CONTRACT | --zero-policy | --stand]
+
+Walks the run config's policy (the trained A1 policy by default); --zero-policy walks a legged_gym-size
+[512, 256, 128] actor whose output is zero instead, --stand only stands.
 """
 
 from __future__ import annotations
@@ -59,16 +62,22 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=300.0, help="seconds of real-time running (default 300)")
     parser.add_argument("--config", type=Path, default=ROOT / "configs" / "a1_sim.toml")
-    parser.add_argument("--policy", help="policy contract (default: a legged_gym-size zero policy, so walk runs)")
+    parser.add_argument("--policy", help="policy contract (default: the config's [daemon] policy)")
+    parser.add_argument("--zero-policy", action="store_true", help="walk a [512, 256, 128] actor whose output is 0")
     parser.add_argument("--stand", action="store_true", help="no policy: the embedded default, which stands")
     parser.add_argument("--priority", type=int, help="override [daemon] realtime_priority (SCHED_FIFO 1..99, 0 off)")
     parser.add_argument("--pin", action="store_true", help="pin the daemon to CPU 1 and the sim to CPU 0")
     parser.add_argument("--baseline", type=float, default=10.0, help="seconds of bare-clock baseline (default 10)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        policy = None if args.stand else args.policy or str(
-            export_zero_policy(load_run_config(args.config).robot, Path(tmp), formats=("torchscript",))["torchscript"])
+        policy = args.policy
+        if args.zero_policy and not args.stand:
+            policy = str(export_zero_policy(load_run_config(args.config).robot, Path(tmp),
+                                            formats=("torchscript",))["torchscript"])
         cfg = load_run_config(args.config, policy=policy)
+        if cfg.policy_path is None and not args.stand:
+            raise SystemExit(f"{args.config} has no [daemon] policy: give --policy, --zero-policy or --stand")
+        policy = str(cfg.policy_path) if cfg.policy_path and not args.stand else None
         if args.priority is not None:
             cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, realtime_priority=args.priority))
         base = bare_clock(args.baseline, cfg.daemon.control_period_s)
