@@ -26,29 +26,28 @@ class DistributionSection:
     std_type: Literal["scalar", "log"]
 
 
-@dataclass(frozen=True, slots=True)
-class ActorSection:
-    class_name: Literal["MLPModel"]
-    hidden_dims: tuple[int, ...]
-    activation: Literal["elu", "relu", "tanh", "selu", "lrelu", "sigmoid", "softplus", "gelu", "swish", "mish"]
-    obs_normalization: bool
-    distribution_cfg: DistributionSection
-
-    def __post_init__(self) -> None:
-        if not self.hidden_dims or min(self.hidden_dims) < 1:
-            raise ValueError(f"hidden_dims: expected one or more positive widths, got {list(self.hidden_dims)}")
+_Activation = Literal["elu", "relu", "tanh", "selu", "lrelu", "sigmoid", "softplus", "gelu", "swish", "mish"]
 
 
 @dataclass(frozen=True, slots=True)
 class CriticSection:
+    """rsl_rl.models.MLPModel's arguments, by their names there."""
+
     class_name: Literal["MLPModel"]
     hidden_dims: tuple[int, ...]
-    activation: Literal["elu", "relu", "tanh", "selu", "lrelu", "sigmoid", "softplus", "gelu", "swish", "mish"]
+    activation: _Activation
     obs_normalization: bool
 
     def __post_init__(self) -> None:
         if not self.hidden_dims or min(self.hidden_dims) < 1:
             raise ValueError(f"hidden_dims: expected one or more positive widths, got {list(self.hidden_dims)}")
+
+
+@dataclass(frozen=True, slots=True)
+class ActorSection(CriticSection):
+    """The critic's arguments plus the output distribution."""
+
+    distribution_cfg: DistributionSection
 
 
 @dataclass(frozen=True, slots=True)
