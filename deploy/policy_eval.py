@@ -28,8 +28,10 @@ from typing import Any
 import numpy as np
 
 from bus import topics
+from bus.errors import ConfigError
 from bus.messages import GroundTruth, Perturbation, TwistCommand
 from deploy.config import RunConfig
+from deploy.contract import load_contract
 from deploy.daemon import Daemon
 from deploy.stack import build_stack
 
@@ -110,11 +112,9 @@ def command_trial(cfg: RunConfig, command: Sequence[float], duration_s: float, s
         return s.result(command, velocity)
 
 
-def push_trial(cfg: RunConfig, kind: str, command: Sequence[float], forces: np.ndarray, period_s: float,
-               settle_s: float, seed: int = 0) -> TrialResult:
-    """Walk `settle_s`, then hold each force of `forces` (k, 3) for `period_s` in turn."""
-    if kind not in PUSH_KINDS:
-        raise ValueError(f"push kind: expected one of {PUSH_KINDS}, got {kind!r}")
+def push_trial(cfg: RunConfig, command: Sequence[float], forces: np.ndarray, period_s: float, settle_s: float,
+               seed: int = 0) -> TrialResult:
+    """Walk `settle_s`, then hold each force of `forces` (k, 3) for `period_s` in turn (see `push_forces`)."""
     with _Session(cfg, seed) as s:
         _start(s, command)
         s.run(settle_s, keep=False)
@@ -130,7 +130,7 @@ def push_trial(cfg: RunConfig, kind: str, command: Sequence[float], forces: np.n
 
 def tracking_grid(cfg: RunConfig, lin_vel_y_max: float = 0.5) -> list[tuple[float, float, float]]:
     """Commands over the policy's ranges: x and yaw at 5 and 3 levels, y at 3 levels within ±lin_vel_y_max."""
-    ranges = cfg_command_ranges(cfg)
+    ranges = command_ranges(cfg)
     xs = np.linspace(*ranges["lin_vel_x"], 5)
     y_lo, y_hi = max(ranges["lin_vel_y"][0], -lin_vel_y_max), min(ranges["lin_vel_y"][1], lin_vel_y_max)
     ys = np.linspace(y_lo, y_hi, 3)
@@ -138,13 +138,11 @@ def tracking_grid(cfg: RunConfig, lin_vel_y_max: float = 0.5) -> list[tuple[floa
     return [(float(x), float(y), float(w)) for x, y, w in itertools.product(xs, ys, ws)]
 
 
-def cfg_command_ranges(cfg: RunConfig) -> dict[str, tuple[float, float]]:
-    from deploy.policy import load_policy
-
+def command_ranges(cfg: RunConfig) -> dict[str, tuple[float, float]]:
+    """The command ranges of the run's policy contract (the contract only; the network is not loaded)."""
     if cfg.policy_path is None:
-        raise ValueError("eval-policy needs a policy: give --policy or set [daemon] policy")
-    contract = load_policy(cfg.policy_path, cfg.robot.joint_names, cfg.daemon.control_period_s).contract
-    return dict(contract.command_ranges)
+        raise ConfigError("eval-policy needs a policy: give --policy or set [daemon] policy")
+    return dict(load_contract(cfg.policy_path, cfg.robot.joint_names, cfg.daemon.control_period_s).command_ranges)
 
 
 def push_forces(kind: str, rng: np.random.Generator, max_force_n: float, duration_s: float,
@@ -209,9 +207,9 @@ def evaluate_pushes(cfg: RunConfig, s: EvalSettings, kind: str, jobs: int = 1) -
     for i in range(s.push_trials):
         command = rng.uniform(-1.0, 1.0, 3) * np.array(s.push_command_max)
         forces, hold = push_forces(kind, rng, cfg.robot.max_push_force_n, s.push_duration_s, s.push_period_s)
-        tasks.append((cfg, kind, tuple(command), forces, hold, s.settle_s, s.seed + 1000 + i))
+        tasks.append((cfg, tuple(command), forces, hold, s.settle_s, s.seed + 1000 + i))
     results: list[TrialResult] = _map(jobs, push_trial, tasks)
-    falls = [{"trial": i, "command": list(r.command), "force_n": tasks[i][3].tolist(), "fall_time_s": r.fall_time_s}
+    falls = [{"trial": i, "command": list(r.command), "force_n": tasks[i][2].tolist(), "fall_time_s": r.fall_time_s}
              for i, r in enumerate(results) if r.fell]
     return {"kind": kind, "trials": len(results), "trial_s": s.push_duration_s, "max_force_n":
             cfg.robot.max_push_force_n, "falls": len(falls), "fallen": falls[:10],

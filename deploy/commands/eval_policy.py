@@ -62,7 +62,7 @@ def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     cfg = load_run_config(args.config, policy=args.policy)
     if cfg.policy_path is None:
-        raise SystemExit("locokit eval-policy: needs a policy (--policy, or [daemon] policy in the config)")
+        raise ConfigError(f"{args.config}: eval-policy needs a policy (--policy, or [daemon] policy in the config)")
     for path in (args.json, args.card):  # refuse now, not after an hour of trials
         if path is not None and not path.parent.is_dir():
             raise ConfigError(f"{path}: no such directory {path.parent}")

@@ -125,8 +125,6 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
     runner, description = make_runner(cfg, env)
     alg = runner.alg
     run_dir = cfg.run_dir
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "model.txt").write_text(description)
     log_path = run_dir / "progress.jsonl"
 
     start_it, samples0, wall0 = 0, 0, 0.0
@@ -139,17 +137,19 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         _restore_rng(env, infos.get("rng"))
         start_it = int(infos.get("iteration", runner.current_learning_iteration)) + 1
         samples0, wall0 = int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0))
+    elif cfg.runner.init_at_random_ep_len:
+        env.env.episode_length[:] = env.env.rng.integers(0, env.max_episode_length, env.num_envs)
+    total_it = cfg.runner.max_iterations
+    if start_it >= total_it:  # before anything in the run directory changes
+        raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
+                          "leaves nothing to train (raise --max-iterations)")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "model.txt").write_text(description)
+    if resume is not None:
         _truncate_log(log_path, start_it)
     else:
         log_path.write_text("")
-        if cfg.runner.init_at_random_ep_len:
-            env.env.episode_length[:] = env.env.rng.integers(0, env.max_episode_length, env.num_envs)
     (run_dir / "config.json").write_text(json.dumps(cfg.resolved(), indent=2, default=str))
-
-    total_it = cfg.runner.max_iterations
-    if start_it >= total_it:
-        raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
-                          "leaves nothing to train (raise --max-iterations)")
     per_iter = cfg.runner.num_steps_per_env * env.num_envs
     stats = _IterationStats(env.num_envs, env.env.dt)
     echo = echo or tqdm.write

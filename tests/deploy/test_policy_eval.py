@@ -30,9 +30,9 @@ def test_a_command_trial_samples_every_tick_after_the_settle_time(zero_cfg) -> N
 
 def test_a_push_beyond_the_bound_topples_the_robot_and_the_trial_says_so(zero_cfg) -> None:
     sideways = np.array([[0.0, 400.0, 0.0]])  # 16x the A1's bound, held: it must go over
-    r = push_trial(zero_cfg, "constant", (0.0, 0.0, 0.0), sideways, period_s=3.0, settle_s=0.2)
+    r = push_trial(zero_cfg, (0.0, 0.0, 0.0), sideways, period_s=3.0, settle_s=0.2)
     assert r.fell and r.fall_time_s is not None
-    gentle = push_trial(zero_cfg, "constant", (0.0, 0.0, 0.0), sideways / 100, period_s=1.0, settle_s=0.2)
+    gentle = push_trial(zero_cfg, (0.0, 0.0, 0.0), sideways / 100, period_s=1.0, settle_s=0.2)
     assert not gentle.fell
 
 
