@@ -18,6 +18,7 @@ Vec3 = Annotated[np.ndarray, Shape(3)]
 Quat = Annotated[np.ndarray, Shape(4)]
 PerJoint = Annotated[np.ndarray, Shape("joint_names")]
 PerFootBool = Annotated[np.ndarray, Shape("foot_names", dtype=np.bool_)]
+PerFoot = Annotated[np.ndarray, Shape("foot_names")]
 PerFootVec3 = Annotated[np.ndarray, Shape(4, 3)]
 
 Mode = Literal["idle", "stand", "walk", "damp"]
@@ -86,7 +87,14 @@ class StateEstimate(BaseState):
 
     estimator: str = field(metadata=_doc("which estimator produced this: truth, ekf"))
     healthy: bool = field(metadata=_doc("false when the estimator has diverged"))
-    nis: float = field(default=0.0, metadata=_doc("normalised innovation squared of the last update"))
+    nis: float = field(metadata=_doc("normalised innovation squared of the last update (sum over its dimensions)"))
+    nis_mean: float = field(metadata=_doc("running mean of NIS per measurement dimension, about 1 when consistent"))
+    gated: int = field(metadata=_doc("measurement blocks (a foot, the attitude) refused by the gate this tick"))
+    rejected: int = field(metadata=_doc("non-finite inputs refused since the start"))
+    foot_force: PerFoot = field(metadata=_doc("vertical ground force on each foot from joint torques, N (truth: nan)"))
+    velocity_std: Vec3 = field(metadata=_doc("standard deviation of base_lin_vel_world, m/s (truth: 0)"))
+    gyro_bias: Vec3 = field(metadata=_doc("estimated gyro bias, rad/s, base frame"))
+    accel_bias: Vec3 = field(metadata=_doc("estimated accelerometer bias, m/s^2, base frame"))
 
 
 @dataclass(frozen=True, slots=True)

@@ -15,6 +15,7 @@ COMMANDS = {
     "train-policy": ("deploy.commands.train_policy", "train a walking policy with PPO and export it"),
     "export-policy": ("deploy.commands.export_policy", "export a training checkpoint with its contract"),
     "eval-policy": ("deploy.commands.eval_policy", "walk, tracking and push trials of a policy in the daemon"),
+    "eval-estimator": ("deploy.commands.eval_estimator", "the ekf estimate against the sim's truth while walking"),
 }
 
 

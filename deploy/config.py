@@ -16,6 +16,7 @@ from typing import Any, Literal
 from bus.errors import ConfigError
 from bus.records import build
 from bus.zenoh_transport import ZenohConfig
+from estimator.leg_odometry import EstimatorConfig
 from sim_bridge.bridge import SimConfig
 from sim_bridge.imu import ImuNoise
 from sim_bridge.model import ModelSpec
@@ -62,6 +63,7 @@ class RobotConfig:
     # The largest horizontal push on the base the robot is built to take, N (the paper's 100 N for ANYmal C;
     # the same acceleration on the A1 is 25 N). Training pushes, push trials and attack envelopes use it.
     max_push_force_n: float
+    estimator: EstimatorConfig     # the ekf estimator's contact thresholds, noise model and health limits
     stand: StandConfig = field(default_factory=StandConfig)
     damp: DampConfig = field(default_factory=DampConfig)
     sim: SimSection = field(default_factory=SimSection)
@@ -97,7 +99,8 @@ class RobotConfig:
 @dataclass(frozen=True, slots=True)
 class DaemonConfig:
     control_period_s: float = 0.02
-    estimator: Literal["truth"] = "truth"   # "ekf" arrives with the estimator (issue 4)
+    # "ekf": IMU + leg odometry (what a real robot has); "truth": the simulator's state (sim bridges only)
+    estimator: Literal["ekf", "truth"] = "ekf"
     policy: str = ""       # contract file, relative to the run config; "" = no policy (stand only)
     # Real-time runs: SCHED_FIFO priority of the tick thread (1..99), as ros2_control's node asks for
     # (50); 0 keeps normal scheduling. Needs root or CAP_SYS_NICE: without, a warning and normal scheduling.
@@ -178,12 +181,16 @@ def load_robot_config(path: Path) -> RobotConfig:
     return build(RobotConfig, _read_toml(path), str(path))
 
 
-def load_run_config(path: Path | str, *, policy: str | None = None) -> RunConfig:
+def load_run_config(path: Path | str, *, policy: str | None = None, estimator: str | None = None) -> RunConfig:
     """Load a run config and its robot file; CLI overrides make a new, re-validated object."""
     path = Path(path).resolve()
     run = build(_RunFile, _read_toml(path), str(path))
     if policy is not None:
         run = dataclasses.replace(run, daemon=dataclasses.replace(run.daemon, policy=str(Path(policy).resolve())))
+    if estimator is not None:
+        if estimator not in ("ekf", "truth"):
+            raise ConfigError(f"--estimator: expected ekf or truth, got {estimator!r}")
+        run = dataclasses.replace(run, daemon=dataclasses.replace(run.daemon, estimator=estimator))
     robot_file = (path.parent / run.robot).resolve()
     robot = load_robot_config(robot_file)
     cfg = RunConfig(path=path, robot_file=robot_file, robot_id=run.robot_id, robot=robot,

@@ -51,6 +51,7 @@ class Stack:
     transport: Any
     truth: Any | None
     policy: Policy | None
+    estimator: Any | None          # estimator.leg_odometry.LegOdometryEstimator; None: the estimate is the truth
     publish_inputs: bool          # the bridge is in this process: put its frames on the bus
     lockstep: bool
     closers: list = field(default_factory=list)
@@ -87,6 +88,7 @@ class Daemon:
         self._stand_t0 = 0.0
         self._startup_walk = target_mode == "walk"  # once: stand, then walk when the ramp is done
         self._last_frame: SensorFrame | None = None
+        self._next_deadline: float | None = None
         self._frame_order = JointOrder(self.joint_names)
         self._key = {name: topics.key(cfg.robot_id, name) for name in topics.TOPICS}
         tr = stack.transport
@@ -119,7 +121,9 @@ class Daemon:
         clock = self.stack.clock
         n_ticks = round(duration_s / self.period)
         wall0 = time.perf_counter()
-        t0 = clock.now()
+        # A later run() continues on the period grid: its first tick is one period after the last one,
+        # not a second tick at the same instant (or, on the wall clock, now if that is later).
+        t0 = clock.now() if self._next_deadline is None else max(self._next_deadline, clock.now())
         if self.tick_count == 0:  # a later run() continues where the last one left off
             first = "stand" if self.target_mode == "walk" else self.target_mode
             self._request(first, f"startup (--mode {self.target_mode})")
@@ -147,6 +151,7 @@ class Daemon:
                 log.warning("overrun: tick %d took %.1f ms, skipped %d deadline(s)",
                             self.tick_count, compute_s * 1e3, missed)
             self.stats.record_timing(started, compute_s, missed)
+        self._next_deadline = t0 + k * self.period
         return self.stats.summary(
             ticks=self.tick_count, sim_time_s=clock.now() - t0, wall_time_s=time.perf_counter() - wall0,
         )
@@ -160,7 +165,11 @@ class Daemon:
             self._last_frame = frame
             q, dq = self._joint_state(frame)
             truth = self.stack.truth.ground_truth() if self.stack.truth is not None else None
-            estimate = estimate_from_truth(truth)
+            ekf = self.stack.estimator
+            estimate = estimate_from_truth(truth) if ekf is None else ekf.update(frame)
+            if not estimate.healthy and self.mode in ("stand", "walk"):
+                self._trip("estimator", t, value=estimate.nis_mean, threshold=ekf.config.health.divergence_nis,
+                           detail=f"estimator unhealthy: {ekf.diagnosis()}")
             self._operator_inputs(t)
             command = self._command(t, q, dq, estimate)
             command = self.stack.bridge.write(command)
@@ -257,6 +266,8 @@ class Daemon:
             self.obs.reset()
         if tr.new == "idle":
             self.trip_rule = ""
+            if self.stack.estimator is not None and what == "reset":
+                self.stack.estimator.reset()  # a diverged estimate is not carried past the operator's reset
         kind = "reset" if what == "reset" else "mode"
         self._event(Event(t=t, tick=self.tick_count, kind=kind, rule=tr.new, detail=f"{tr.old} -> {tr.new}: {cause}"))
 

@@ -47,7 +47,7 @@ class TrialResult:
     tripped: str             # the daemon's trip rule if it damped, else ""
 
 
-class _Session:
+class DaemonSession:
     """One lockstep daemon session with a handle on the bus."""
 
     def __init__(self, cfg: RunConfig, seed: int) -> None:
@@ -61,7 +61,7 @@ class _Session:
             raise
         self._keys = {name: topics.key(cfg.robot_id, name) for name in ("twist", "perturbation")}
 
-    def __enter__(self) -> _Session:
+    def __enter__(self) -> DaemonSession:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -96,7 +96,7 @@ class _Session:
                            velocity=velocity, tripped=self.daemon.trip_rule)
 
 
-def _start(session: _Session, command: Sequence[float]) -> None:
+def _start(session: DaemonSession, command: Sequence[float]) -> None:
     """Stand ramp, then walk with `command` from the first walk tick."""
     session.twist(command)
     session.run(session.cfg.robot.stand.ramp_s + session.cfg.daemon.control_period_s, keep=False)
@@ -105,7 +105,7 @@ def _start(session: _Session, command: Sequence[float]) -> None:
 def command_trial(cfg: RunConfig, command: Sequence[float], duration_s: float, settle_s: float,
                   seed: int = 0) -> TrialResult:
     """Walk with one command for settle_s + duration_s; velocities of the last duration_s."""
-    with _Session(cfg, seed) as s:
+    with DaemonSession(cfg, seed) as s:
         _start(s, command)
         s.run(settle_s, keep=False)
         velocity = s.run(duration_s, keep=True)
@@ -115,7 +115,7 @@ def command_trial(cfg: RunConfig, command: Sequence[float], duration_s: float, s
 def push_trial(cfg: RunConfig, command: Sequence[float], forces: np.ndarray, period_s: float, settle_s: float,
                seed: int = 0) -> TrialResult:
     """Walk `settle_s`, then hold each force of `forces` (k, 3) for `period_s` in turn (see `push_forces`)."""
-    with _Session(cfg, seed) as s:
+    with DaemonSession(cfg, seed) as s:
         _start(s, command)
         s.run(settle_s, keep=False)
         parts = []

@@ -40,6 +40,23 @@ def make_mujoco_bridge(cfg: RunConfig, seed: int):
     return bridge_cls(built, cfg.robot.sim_config(), np.random.default_rng(seed))
 
 
+def make_estimator(cfg: RunConfig):
+    """The ekf estimator on the robot's URDF (the one the simulator builds from), or None for "truth"."""
+    if cfg.daemon.estimator == "truth":
+        return None
+    from estimator.kinematics import LegKinematics
+    from estimator.leg_odometry import LegOdometryEstimator
+    from sim_bridge.model import urdf_path
+
+    m = cfg.robot.model
+    try:
+        kin = LegKinematics(urdf_path(m.urdf_package, m.urdf_file), cfg.robot.joint_names, cfg.robot.foot_names,
+                            m.imu_link)
+    except ValueError as exc:
+        raise ConfigError(f"{cfg.robot_file}: leg kinematics: {exc}") from None
+    return LegOdometryEstimator(cfg.robot.estimator, kin)
+
+
 def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int) -> Stack:
     """Open every part of the run's combination; the caller closes it with `Stack.close()`."""
     policy = None
@@ -54,7 +71,8 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int) -> Stack:
     inline = lockstep or cfg.bridge.process == "inline"
     transport_cls = resolve(TRANSPORTS, "bus", "inproc" if lockstep else cfg.bus.kind)
     transport = transport_cls() if lockstep else transport_cls(cfg.bus.daemon)
-    stack = Stack(bridge=None, clock=None, transport=transport, truth=None, policy=policy,
+    estimator = make_estimator(cfg)
+    stack = Stack(bridge=None, clock=None, transport=transport, truth=None, policy=policy, estimator=estimator,
                   publish_inputs=inline, lockstep=lockstep, closers=[transport.close])
     try:
         # Lockstep publishes in line, so a run's log is in tick order and reproducible.
@@ -73,6 +91,9 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int) -> Stack:
         bridge.activate()
         stack.bridge = bridge
         stack.truth = bridge  # both sim bridges serve ground truth; the CAN bridge will not
+        if estimator is None and getattr(bridge, "ground_truth", None) is None:
+            raise ConfigError(f'[daemon] estimator = "truth" needs a simulator\'s ground truth, and the '
+                              f'{cfg.bridge.kind} bridge has none: use estimator = "ekf"')
         # The clock starts last, so an inline bridge's physics starts with the first tick.
         stack.clock = resolve(CLOCKS, "clock", "sim" if lockstep else "wall")()
         if inline:

@@ -25,13 +25,15 @@ def _suites(text: str) -> tuple[str, ...]:
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="locokit eval-policy",
-        description="Trials of a policy in the daemon (lockstep, ground-truth state), each a fresh session: "
-        "walk (0.4 m/s forward for 60 s: falls, mean speed), tracking (a grid of commands over the policy's "
-        "ranges, lateral within +-0.5 m/s: velocity RMSE once settled), push (the paper's ST1 constant random push "
-        "and ST2 random pushes at 0.5 Hz, up to the robot's max_push_force_n: falls). See docs/training.md.",
+        description="Trials of a policy in the daemon (lockstep; ground-truth state unless --estimator ekf), each "
+        "a fresh session: walk (0.4 m/s forward for 60 s: falls, mean speed), tracking (a grid of commands over the "
+        "policy's ranges, lateral within +-0.5 m/s: velocity RMSE once settled), push (the paper's ST1 constant random "
+        "push and ST2 random pushes at 0.5 Hz, up to the robot's max_push_force_n: falls). See docs/training.md.",
     )
     add_config_argument(p)
     p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
+    p.add_argument("--estimator", choices=("truth", "ekf"), default="truth",
+                   help="state the policy observes (default truth: the policy's own figures, whatever the config says)")
     p.add_argument("--suite", type=_suites, default=SUITES, help="comma-separated: walk,tracking,push (default all)")
     p.add_argument("--push-trials", type=int, default=200, help="trials per push kind (default 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of the trials' commands, pushes and sim noise")
@@ -60,7 +62,7 @@ def format_results(r: dict[str, Any]) -> str:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
-    cfg = load_run_config(args.config, policy=args.policy)
+    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
     if cfg.policy_path is None:
         raise ConfigError(f"{args.config}: eval-policy needs a policy (--policy, or [daemon] policy in the config)")
     for path in (args.json, args.card):  # refuse now, not after an hour of trials

@@ -1,0 +1,182 @@
+"""The `ekf` estimator: leg kinematics + torque-based contacts + the error-state EKF.
+
+One `update(frame)` per control tick: propagate with the frame's IMU sample over the time since
+the last frame, detect contacts, gate and fuse each standing foot's velocity and the IMU's
+attitude, and report the estimate with its health. Inputs that are not finite are refused
+(counted) and never reach the filter; a filter that goes non-finite anyway is rolled back.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bus.joint_order import JointOrder
+from bus.messages import SensorFrame, StateEstimate
+from estimator.contact import ContactConfig, ContactDetector, foot_forces
+from estimator.ekf import FilterNoise, LegOdometryEKF, matrix_to_quat, quat_to_matrix
+from estimator.kinematics import LegKinematics
+
+
+@dataclass(frozen=True, slots=True)
+class HealthConfig:
+    gate_nis: float = 16.27          # chi-square, 3 dof, 99.9 %: a foot's or the attitude's block above it is refused
+    divergence_nis: float = 8.0      # running mean NIS per dimension above this: diverged
+    window_s: float = 1.0            # time constant of that running mean
+    gate_timeout_s: float = 0.3      # every standing foot refused this long: diverged (and the velocity re-opened)
+    max_velocity_std: float = 0.5    # m/s, velocity standard deviation above this: diverged
+    max_dt_s: float = 0.1            # a gap between frames longer than this is propagated as this, and counted
+
+    def __post_init__(self) -> None:
+        for name in self.__dataclass_fields__:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"estimator health {name}: expected a finite value > 0, got {value}")
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorConfig:
+    """The robot file's [estimator] table."""
+
+    contact: ContactConfig
+    noise: FilterNoise = field(default_factory=FilterNoise)
+    health: HealthConfig = field(default_factory=HealthConfig)
+
+
+class LegOdometryEstimator:
+    """Turns sensor frames into `StateEstimate`s (estimator = "ekf")."""
+
+    def __init__(self, config: EstimatorConfig, kinematics: LegKinematics) -> None:
+        self.config = config
+        self.kin = kinematics
+        self.filter = LegOdometryEKF(config.noise)
+        self.contacts = ContactDetector(config.contact, len(kinematics.foot_names))
+        self._order = JointOrder(kinematics.joint_names)
+        self._imu_rot = kinematics.imu_rotation
+        self._meas = self.filter.measurement_buffer(len(kinematics.foot_names))
+        self.rejected = 0
+        self.long_gaps = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Start again from the next frame (its orientation, zero velocity)."""
+        self._last_t: float | None = None
+        self._gyro = np.zeros(3)
+        self._accel = np.array([0.0, 0.0, 9.81])
+        self._nis_mean = 1.0
+        self._all_gated_s = 0.0
+        self._last_nis = 0.0
+        self._force = np.full(len(self.kin.foot_names), np.nan)
+        self.contacts.reset()
+
+    # -- one tick --------------------------------------------------------------------------
+    def update(self, frame: SensorFrame) -> StateEstimate:
+        order = self._order.indices(frame.joint_names)
+        q, dq, tau = frame.q[order], frame.dq[order], frame.tau[order]
+        gyro_ok = _finite(frame.gyro, frame.accel)
+        joints_ok = _finite(q, dq, tau)
+        quat_ok = _finite(frame.imu_quat) and float(frame.imu_quat @ frame.imu_quat) > 0.25
+        self.rejected += (not gyro_ok) + (not joints_ok) + (not quat_ok)
+        if gyro_ok:  # the last good sample is held over a refused one
+            self._gyro = self._imu_rot @ frame.gyro
+            self._accel = self._imu_rot @ frame.accel
+        imu_rot = quat_to_matrix(frame.imu_quat) @ self._imu_rot.T if quat_ok else None
+        gated = 0
+        if self._last_t is None:
+            self._initialise(frame.t, imu_rot, q, dq, joints_ok)
+        elif frame.t > self._last_t:
+            gated = self._step(frame.t, imu_rot, q, dq, tau, joints_ok)
+        return self._estimate(frame, gated)
+
+    def _initialise(self, t: float, imu_rot: np.ndarray | None, q, dq, joints_ok: bool) -> None:
+        rot = imu_rot if imu_rot is not None else np.eye(3)
+        height = 0.0
+        if joints_ok:
+            feet = self.kin.evaluate(q, dq).foot_pos @ rot.T
+            height = float(-feet[:, 2].min())
+        self.filter.reset(rot, np.array([0.0, 0.0, height]))
+        self._last_t = t
+
+    def _step(self, t: float, imu_rot, q, dq, tau, joints_ok: bool) -> int:
+        health = self.config.health
+        dt = t - self._last_t
+        self._last_t = t
+        if dt > health.max_dt_s:
+            self.long_gaps += 1
+            dt = health.max_dt_s
+        ekf = self.filter
+        saved = (ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P.copy())
+        ekf.propagate(self._gyro, self._accel, dt)
+        m = self._meas
+        n_feet = len(self.contacts.contact)
+        if joints_ok:
+            legs = self.kin.evaluate(q, dq)
+            force = foot_forces(legs.jacobian, tau[self.kin.leg_joints])
+            self._force = force @ ekf.rot[2]  # world-vertical component of base-frame forces
+            stance = self.contacts.update(self._force)
+            ekf.fill_legs(m, legs.foot_pos, legs.foot_vel, self._gyro, stance)
+        else:
+            m.offered[:n_feet] = False
+        ekf.fill_attitude(m, imu_rot)
+        nis = ekf.block_nis(m)
+        accept = m.offered & (nis <= health.gate_nis)
+        gated = int(m.offered.sum() - accept.sum())
+        dims = int(m.dims[accept].sum())
+        self._last_nis = float(nis[accept].sum())
+        legs_used = int(accept[:n_feet].sum())
+        n_legs = int(m.offered[:n_feet].sum())
+        if dims:
+            ekf.update(m, accept)
+        if not ekf.finite():  # never let one bad step poison every later one
+            ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P = saved
+            self.rejected += 1
+            return gated
+        if dims:
+            alpha = min(1.0, dt / health.window_s)
+            self._nis_mean += alpha * (self._last_nis / dims - self._nis_mean)
+        if n_legs and not legs_used:
+            self._all_gated_s += dt
+            if self._all_gated_s >= health.gate_timeout_s:
+                # Every standing foot disagrees with the prediction for too long: trust the legs again.
+                ekf.kf.P[3:6, 3:6] += np.eye(3) * ekf.noise.initial_velocity_std**2
+        elif legs_used:
+            self._all_gated_s = 0.0
+        return gated
+
+    def diagnosis(self) -> str:
+        """Why the estimate is unhealthy ("" when it is healthy)."""
+        ekf, health = self.filter, self.config.health
+        reasons = []
+        if not ekf.finite():
+            reasons.append("the filter state is not finite")
+        if self._nis_mean > health.divergence_nis:
+            reasons.append(f"mean NIS per dimension {self._nis_mean:.2f} > {health.divergence_nis}")
+        if self._all_gated_s >= health.gate_timeout_s:
+            reasons.append(f"every standing foot refused by the gate for {self._all_gated_s:.2f} s "
+                           f">= {health.gate_timeout_s} s")
+        std = float(ekf.velocity_std.max())
+        if std > health.max_velocity_std:
+            reasons.append(f"velocity std {std:.3f} m/s > {health.max_velocity_std} m/s")
+        return "; ".join(reasons)
+
+    def _estimate(self, frame: SensorFrame, gated: int) -> StateEstimate:
+        ekf, health = self.filter, self.config.health
+        vel_std = ekf.velocity_std
+        healthy = bool(ekf.finite() and self._nis_mean <= health.divergence_nis and self._all_gated_s <
+                       health.gate_timeout_s and float(vel_std.max()) <= health.max_velocity_std)
+        rot = ekf.rot
+        return StateEstimate(
+            # the filter and the detector replace these arrays every step, so they are not copied
+            t=frame.t, tick=frame.tick, base_pos=ekf.pos, base_quat=matrix_to_quat(rot),
+            base_lin_vel_world=ekf.vel, base_lin_vel_body=rot.T @ ekf.vel,
+            base_ang_vel_body=self._gyro - ekf.gyro_bias, foot_names=self.kin.foot_names,
+            foot_contact=self.contacts.contact, estimator="ekf", healthy=healthy, nis=self._last_nis,
+            nis_mean=self._nis_mean, gated=gated, rejected=self.rejected, foot_force=self._force,
+            velocity_std=vel_std, gyro_bias=ekf.gyro_bias, accel_bias=ekf.accel_bias,
+        )
+
+
+def _finite(*arrays: np.ndarray) -> bool:
+    return math.isfinite(sum(np.add.reduce(a, None) for a in arrays))  # a NaN or infinity spoils the sum
