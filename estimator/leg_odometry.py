@@ -23,6 +23,7 @@ from estimator.kinematics import LegKinematics
 @dataclass(frozen=True, slots=True)
 class HealthConfig:
     gate_nis: float = 16.27          # chi-square, 3 dof, 99.9 %: a foot's or the attitude's block above it is refused
+    agreement_mps: float = 0.1       # with 3+ feet standing, a foot this far from their median velocity is refused
     divergence_nis: float = 8.0      # running mean NIS per dimension above this: diverged
     window_s: float = 1.0            # time constant of that running mean
     gate_timeout_s: float = 0.3      # every standing foot refused this long: diverged (and the velocity re-opened)
@@ -122,6 +123,13 @@ class LegOdometryEstimator:
         ekf.fill_attitude(m, imu_rot)
         nis = ekf.block_nis(m)
         accept = m.offered & (nis <= health.gate_nis)
+        stance = m.offered[:n_feet]
+        if stance.sum() >= 3:
+            # Three or more standing feet outvote one that slips: its velocity disagrees with theirs, even while
+            # it still lies inside the prior's gate.
+            res = m.residual[:n_feet]
+            spread = np.linalg.norm(res - np.median(res[stance], axis=0), axis=1)
+            accept[:n_feet] &= spread <= health.agreement_mps
         gated = int(m.offered.sum() - accept.sum())
         dims = int(m.dims[accept].sum())
         self._last_nis = float(nis[accept].sum())

@@ -1,0 +1,92 @@
+"""Update time of the ekf estimator, per sensor frame, over a recorded walk.
+
+The frames come from a lockstep walk of the default A1 policy (mixed commands, IMU noise on); each
+`LegOdometryEstimator.update(frame)` is timed back to back, three passes, garbage collection
+frozen as in the daemon. Baselines measured in the same run, for the ratios: the leg kinematics
+alone (Pinocchio), and filterpy's predict + a 9-row update on the same 15-state filter alone.
+Target: update p99 <= 200 us.
+
+    .venv/bin/python bench/estimator_update.py [--config configs/a1_sim.toml] [--seconds 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bus import topics  # noqa: E402
+from bus.messages import SensorFrame  # noqa: E402
+from deploy.config import load_run_config  # noqa: E402
+from deploy.estimator_eval import command_schedule  # noqa: E402
+from deploy.policy_eval import DaemonSession  # noqa: E402
+from deploy.stack import make_estimator  # noqa: E402
+
+
+def record(cfg, seconds: float) -> list[SensorFrame]:
+    with DaemonSession(cfg, 0) as s:
+        frames = s.stack.transport.subscribe(topics.key(cfg.robot_id, "sensors"), SensorFrame, "all")
+        for command in command_schedule(cfg, seconds, 5.0, 0):
+            s.twist(command)
+            s.daemon.run(5.0)
+        return frames.take()
+
+
+def timed(fn, items) -> np.ndarray:
+    out = np.empty(len(items))
+    for i, item in enumerate(items):
+        t0 = time.perf_counter_ns()
+        fn(item)
+        out[i] = time.perf_counter_ns() - t0
+    return out * 1e-3
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--config", default=str(ROOT / "configs" / "a1_sim.toml"))
+    ap.add_argument("--seconds", type=float, default=30.0, help="length of the recorded walk (default 30)")
+    args = ap.parse_args()
+    cfg = load_run_config(args.config, estimator="ekf")
+    frames = record(cfg, args.seconds)
+    est = make_estimator(cfg)
+    kin, ekf = est.kin, est.filter
+    order = est._order.indices(frames[0].joint_names)
+    joints = [(f.q[order], f.dq[order]) for f in frames]
+    meas = ekf.measurement_buffer(len(kin.foot_names))
+    meas.residual[:] = 0.01
+    accept = np.array([True, True, False, False, True])
+
+    def filter_only(f: SensorFrame) -> None:
+        ekf.propagate(f.gyro, f.accel, 0.02)
+        ekf.update(meas, accept)
+
+    gc.collect()
+    gc.freeze()
+    update, kinematics, kalman = [], [], []
+    for _ in range(3):
+        est.reset()
+        update.append(timed(est.update, frames))
+        kinematics.append(timed(lambda qd: kin.evaluate(*qd), joints))
+        ekf.reset(np.eye(3), np.zeros(3))
+        kalman.append(timed(filter_only, frames))
+    update, kinematics, kalman = (np.concatenate(x) for x in (update, kinematics, kalman))
+    print(f"estimator update, {cfg.robot.name}, {len(frames)} frames x 3 passes:")
+    for name, x in (("update (all of it)", update), ("  kinematics alone", kinematics),
+                    ("  filterpy predict+update alone", kalman)):
+        print(f"  {name:<32} p50 {np.percentile(x, 50):7.1f} us   p99 {np.percentile(x, 99):7.1f} us   "
+              f"max {x.max():8.1f} us")
+    p99 = np.percentile(update, 99)
+    print(f"ratios (p50): update / kinematics {np.median(update) / np.median(kinematics):.1f}x, "
+          f"update / filter {np.median(update) / np.median(kalman):.1f}x")
+    print(f"target update p99 <= 200 us: {p99:.1f} us -> {'met' if p99 <= 200 else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

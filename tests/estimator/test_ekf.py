@@ -1,0 +1,185 @@
+"""The ekf estimator in the daemon against MuJoCo's ground truth, with the sim's IMU noise and bias on."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bus import topics
+from bus.messages import Event, GroundTruth, SensorFrame, StateEstimate
+from deploy.config import load_run_config
+from deploy.daemon import Daemon
+from deploy.estimator_eval import TARGETS, accuracy_run, rpy, walk_run
+from deploy.stack import build_stack, make_estimator
+
+A1 = Path(__file__).resolve().parents[2] / "configs" / "a1_sim.toml"
+
+
+@pytest.fixture(scope="module")
+def cfg():
+    c = load_run_config(A1, estimator="ekf")
+    assert c.robot.sim.imu_noise.enabled and c.robot.sim.imu_noise.gyro_bias_std > 0
+    return c
+
+
+def _with_health(cfg, **health):
+    est = cfg.robot.estimator
+    est = dataclasses.replace(est, health=dataclasses.replace(est.health, **health))
+    return dataclasses.replace(cfg, robot=dataclasses.replace(cfg.robot, estimator=est))
+
+
+class _Standing:
+    """A lockstep daemon session holding stand, with the state and truth streams."""
+
+    def __init__(self, cfg, seed=0):
+        self.stack = build_stack(cfg, lockstep=True, seed=seed)
+        self.daemon = Daemon(cfg, self.stack, target_mode="stand")
+        tr = self.stack.transport
+        self.state = tr.subscribe(topics.key(cfg.robot_id, "state"), StateEstimate, "all")
+        self.truth = tr.subscribe(topics.key(cfg.robot_id, "truth"), GroundTruth, "all")
+
+    def run(self, seconds):
+        self.daemon.run(seconds)
+        return self.state.take(), self.truth.take()
+
+    def close(self):
+        self.stack.close()
+
+
+def test_stationary_robot_converges(cfg):
+    s = _Standing(cfg)
+    try:
+        s.run(10.0)
+        est, truth = s.run(1.0)
+        e, t = est[-1], truth[-1]
+        imu = s.stack.bridge._imu
+        assert np.abs(e.base_lin_vel_world - t.base_lin_vel_world).max() < 0.01
+        tilt_err = np.degrees(np.abs(rpy(np.array([e.base_quat])) - rpy(np.array([t.base_quat])))[0, :2])
+        assert tilt_err.max() < 0.2
+        # the gyro bias, drawn at 0.005 rad/s per axis, is learnt from the legs (z too: the feet see yaw)
+        assert np.abs(e.gyro_bias - imu.gyro_bias).max() < 0.2 * np.abs(imu.gyro_bias).max()
+        assert e.healthy and e.foot_contact.all() and e.velocity_std.max() < 0.05
+    finally:
+        s.close()
+
+
+def _slip(cfg, force_n=30.0):
+    """Stand, then make the FL foot frictionless and push it sideways for 1 s; max |v error| per axis."""
+    s = _Standing(cfg)
+    try:
+        s.run(4.0)
+        b = s.stack.bridge
+        g = int(b.built.foot_geom_ids[0])
+        b.model.geom_friction[g] = 0.0
+        b.model.geom_priority[g] = 2  # above the floor's, so this foot's friction (0) is the contact's
+        p0 = b.data.geom_xpos[g].copy()
+        b.data.xfrc_applied[b.model.geom_bodyid[g], :3] = [0.0, force_n, 0.0]
+        est, truth = s.run(1.0)
+        slid = np.linalg.norm(b.data.geom_xpos[g] - p0)
+        err = np.array([np.abs(e.base_lin_vel_world - t.base_lin_vel_world) for e, t in zip(est, truth, strict=True)])
+        return slid, err.max(axis=0), sum(e.gated for e in est), all(e.healthy for e in est)
+    finally:
+        s.close()
+
+
+def test_slipping_foot_is_gated_rather_than_corrupting_the_velocity(cfg):
+    slid, err, gated, healthy = _slip(cfg)
+    assert slid > 0.05  # the foot really slides
+    assert gated > 5 and healthy
+    assert err.max() < 0.06
+    # the same slip with every gate open: the sliding foot drags the estimate
+    _, err_open, gated_open, _ = _slip(_with_health(cfg, gate_nis=1e12, agreement_mps=1e12))
+    assert gated_open == 0
+    assert err_open.max() > 2 * err.max()
+
+
+def _frames(cfg, seconds, seed=0):
+    stack = build_stack(cfg, lockstep=True, seed=seed)
+    try:
+        frames = stack.transport.subscribe(topics.key(cfg.robot_id, "sensors"), SensorFrame, "all")
+        Daemon(cfg, stack, target_mode="walk", twist=(0.4, 0.0, 0.0)).run(seconds)
+        return frames.take()
+    finally:
+        stack.close()
+
+
+def test_non_finite_measurements_are_refused_without_poisoning_the_state(cfg):
+    frames = _frames(cfg, 4.0)
+    clean, dirty = make_estimator(cfg), make_estimator(cfg)
+    bad = {100: "gyro", 101: "q", 102: "imu_quat", 103: "tau", 104: "accel"}
+    last_clean = last_dirty = None
+    for k, f in enumerate(frames):
+        last_clean = clean.update(f)
+        if k in bad:
+            value = getattr(f, bad[k]).copy()
+            value[1] = np.nan if k % 2 else np.inf
+            f = dataclasses.replace(f, **{bad[k]: value})
+        last_dirty = dirty.update(f)
+        assert np.all(np.isfinite(last_dirty.base_lin_vel_world)) and np.all(np.isfinite(last_dirty.base_quat))
+        assert last_dirty.healthy
+    assert last_dirty.rejected == len(bad) and last_clean.rejected == 0
+    # five refused inputs out of 200 ticks leave the estimate where the clean one is
+    np.testing.assert_allclose(last_dirty.base_lin_vel_world, last_clean.base_lin_vel_world, atol=0.02)
+
+
+def test_legs_that_contradict_the_imu_make_it_unhealthy_and_the_daemon_damps(cfg):
+    stack = build_stack(cfg, lockstep=True, seed=0)
+    try:
+        events = stack.transport.subscribe(topics.key(cfg.robot_id, "events"), Event, "all")
+        daemon = Daemon(cfg, stack, target_mode="stand")
+        daemon.run(3.0)
+        read = stack.bridge.read
+
+        def lying_encoders():  # every joint reports 3 rad/s more than it turns: the legs "run" at metres per second
+            f = read()
+            return dataclasses.replace(f, dq=f.dq + 3.0)
+
+        stack.bridge.read = lying_encoders
+        daemon.run(1.0)
+        trips = [e for e in events.take() if e.kind == "trip"]
+        assert [e.rule for e in trips] == ["estimator"]
+        assert "gate" in trips[0].detail
+        assert daemon.mode == "damp"
+        assert trips[0].t - 3.0 <= cfg.robot.estimator.health.gate_timeout_s + 0.1
+    finally:
+        stack.close()
+
+
+def test_estimator_figures_reproduce_from_a_fixed_seed(cfg):
+    a = accuracy_run(cfg, duration_s=6.0, segment_s=3.0, seed=7)
+    b = accuracy_run(cfg, duration_s=6.0, segment_s=3.0, seed=7)
+    assert a == b
+    assert a != accuracy_run(cfg, duration_s=6.0, segment_s=3.0, seed=8)
+
+
+def test_sixty_seconds_of_mixed_commands_meet_the_accuracy_targets(cfg):
+    r = accuracy_run(cfg, duration_s=60.0, segment_s=5.0, seed=0)
+    assert not r["fell"] and r["tripped"] == ""
+    assert r["duration_s"] > 59.0 and r["distance_m"] > 20.0
+    over = {k: r[k] for k, target in TARGETS.items() if not r[k] <= target}
+    assert not over, f"over target: {over}"
+
+
+def test_the_default_policy_walks_on_the_estimate(cfg):
+    r = walk_run(cfg, command=(0.4, 0.0, 0.0), duration_s=60.0)
+    assert not r["fell"] and r["tripped"] == ""
+    assert r["speed_error"] <= 0.05
+
+
+def test_estimator_choice_and_bad_estimator_config_are_refused_before_the_robot_moves(tmp_path):
+    from bus.errors import ConfigError
+
+    assert load_run_config(A1, estimator="truth").daemon.estimator == "truth"
+    with pytest.raises(ConfigError, match="--estimator"):
+        load_run_config(A1, estimator="kalman")
+    robot = (A1.parent / "robots" / "a1.toml").read_text()
+    bad = tmp_path / "robots"
+    bad.mkdir()
+    (bad / "a1.toml").write_text(robot.replace("off_force_n = 7.5", "off_force_n = 70.0"))
+    run = tmp_path / "run.toml"
+    run.write_text(A1.read_text().replace('policy = "policies/a1_flat/policy.toml"', 'policy = ""'))
+    with pytest.raises(ConfigError, match="off_force_n"):
+        load_run_config(run)
