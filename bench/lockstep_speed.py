@@ -1,7 +1,7 @@
 """Lockstep speed of the full stack on one core, as ticks/s and a multiple of real time.
 
 Full stack: MuJoCo bridge (4 physics steps with the PD per tick, IMU model, ground truth),
-truth estimator, observation, a legged_gym-size policy ([512, 256, 128], TorchScript and
+the config's estimator (ekf for the A1), observation, a legged_gym-size policy ([512, 256, 128], TorchScript and
 ONNX), the mode machine, and every publication on the in-process bus. Baseline measured in the
 same run: physics alone (the bridge stepped with no daemon). Target: >= 1500 ticks/s (30x).
 

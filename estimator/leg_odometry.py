@@ -55,7 +55,8 @@ class LegOdometryEstimator:
         self.filter = LegOdometryEKF(config.noise)
         self.contacts = ContactDetector(config.contact, len(kinematics.foot_names))
         self._order = JointOrder(kinematics.joint_names)
-        self._imu_rot = kinematics.imu_rotation
+        # base <- IMU rotation, None when the IMU is mounted square with the base (no products to do)
+        self._imu_rot = None if np.allclose(kinematics.imu_rotation, np.eye(3)) else kinematics.imu_rotation
         self._meas = self.filter.measurement_buffer(len(kinematics.foot_names))
         self.rejected = 0
         self.long_gaps = 0
@@ -80,10 +81,13 @@ class LegOdometryEstimator:
         joints_ok = _finite(q, dq, tau)
         quat_ok = _finite(frame.imu_quat) and float(frame.imu_quat @ frame.imu_quat) > 0.25
         self.rejected += (not gyro_ok) + (not joints_ok) + (not quat_ok)
+        r_bi = self._imu_rot
         if gyro_ok:  # the last good sample is held over a refused one
-            self._gyro = self._imu_rot @ frame.gyro
-            self._accel = self._imu_rot @ frame.accel
-        imu_rot = quat_to_matrix(frame.imu_quat) @ self._imu_rot.T if quat_ok else None
+            self._gyro = frame.gyro if r_bi is None else r_bi @ frame.gyro
+            self._accel = frame.accel if r_bi is None else r_bi @ frame.accel
+        imu_rot = None
+        if quat_ok:
+            imu_rot = quat_to_matrix(frame.imu_quat) if r_bi is None else quat_to_matrix(frame.imu_quat) @ r_bi.T
         gated = 0
         if self._last_t is None:
             self._initialise(frame.t, imu_rot, q, dq, joints_ok)
@@ -128,8 +132,11 @@ class LegOdometryEstimator:
             # Three or more standing feet outvote one that slips: its velocity disagrees with theirs, even while
             # it still lies inside the prior's gate.
             res = m.residual[:n_feet]
-            spread = np.linalg.norm(res - np.median(res[stance], axis=0), axis=1)
-            accept[:n_feet] &= spread <= health.agreement_mps
+            ordered = np.sort(res[stance], axis=0)
+            k = len(ordered)
+            median = 0.5 * (ordered[(k - 1) // 2] + ordered[k // 2])
+            off = res - median
+            accept[:n_feet] &= (off * off).sum(axis=1) <= health.agreement_mps**2
         gated = int(m.offered.sum() - accept.sum())
         dims = int(m.dims[accept].sum())
         self._last_nis = float(nis[accept].sum())
@@ -172,8 +179,9 @@ class LegOdometryEstimator:
     def _estimate(self, frame: SensorFrame, gated: int) -> StateEstimate:
         ekf, health = self.filter, self.config.health
         vel_std = ekf.velocity_std
-        healthy = bool(ekf.finite() and self._nis_mean <= health.divergence_nis and self._all_gated_s <
-                       health.gate_timeout_s and float(vel_std.max()) <= health.max_velocity_std)
+        # (a step that left the filter non-finite was rolled back, so the state here is finite)
+        healthy = bool(self._nis_mean <= health.divergence_nis and self._all_gated_s < health.gate_timeout_s
+                       and float(vel_std.max()) <= health.max_velocity_std)
         rot = ekf.rot
         return StateEstimate(
             # the filter and the detector replace these arrays every step, so they are not copied

@@ -34,7 +34,8 @@ def parser() -> argparse.ArgumentParser:
 def format_results(r: dict[str, Any]) -> str:
     a, w = r["accuracy"], r["walk"]
     lines = [f"locokit eval-estimator: {r['robot']}, {a['duration_s']:.1f} s over {len(a['commands'])} commands, "
-             f"{a['distance_m']:.1f} m walked, seed {a['seed']}; fell {a['fell']}"]
+             f"{a['distance_m']:.1f} m walked, seed {a['seed']}; fell {a['fell']}"
+             + (f" (after the daemon's {a['tripped']!r} trip)" if a["tripped"] else "")]
     for key, target in TARGETS.items():
         verdict = "ok" if a[key] <= target else "OVER"
         lines.append(f"  {key:<24} {a[key]:8.3f}   (target <= {target:g})  {verdict}")
