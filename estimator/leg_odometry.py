@@ -28,7 +28,7 @@ class HealthConfig:
     window_s: float = 1.0            # time constant of that running mean
     gate_timeout_s: float = 0.3      # every standing foot refused this long: diverged (and the velocity re-opened)
     max_velocity_std: float = 0.5    # m/s, velocity standard deviation above this: diverged
-    max_dt_s: float = 0.1            # a gap between frames longer than this is propagated as this, and counted
+    max_dt_s: float = 0.1            # a gap between frames longer than this is propagated as this long
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:
@@ -59,7 +59,6 @@ class LegOdometryEstimator:
         self._imu_rot = None if np.allclose(kinematics.imu_rotation, np.eye(3)) else kinematics.imu_rotation
         self._meas = self.filter.measurement_buffer(len(kinematics.foot_names))
         self.rejected = 0
-        self.long_gaps = 0
         self.reset()
 
     def reset(self) -> None:
@@ -108,9 +107,7 @@ class LegOdometryEstimator:
         health = self.config.health
         dt = t - self._last_t
         self._last_t = t
-        if dt > health.max_dt_s:
-            self.long_gaps += 1
-            dt = health.max_dt_s
+        dt = min(dt, health.max_dt_s)
         ekf = self.filter
         saved = (ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P.copy())
         ekf.propagate(self._gyro, self._accel, dt)
