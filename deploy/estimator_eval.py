@@ -23,7 +23,7 @@ import numpy as np
 from bus import topics
 from bus.messages import GroundTruth, StateEstimate
 from deploy.config import RunConfig
-from deploy.policy_eval import DaemonSession, command_ranges
+from deploy.policy_eval import DaemonSession, EvalSettings, command_ranges, evaluate_walk
 
 TARGETS = {"vel_rmse_x": 0.05, "vel_rmse_y": 0.05, "roll_rmse_deg": 0.5, "pitch_rmse_deg": 0.5,
            "yaw_drift_deg_per_min": 2.0, "position_drift_pct": 3.0}
@@ -105,10 +105,6 @@ def accuracy_run(cfg: RunConfig, duration_s: float = 60.0, segment_s: float = 5.
 
 def walk_run(cfg: RunConfig, command: tuple[float, float, float] = (0.4, 0.0, 0.0), duration_s: float = 60.0,
              settle_s: float = 2.0, seed: int = 0) -> dict[str, Any]:
-    """The policy on the ekf estimate, one command: falls and the true mean velocity (eval-policy's walk)."""
-    from deploy.policy_eval import command_trial
-
-    r = command_trial(with_ekf(cfg), command, duration_s, settle_s, seed=seed)
-    mean = r.velocity.mean(axis=0) if len(r.velocity) else np.full(3, math.nan)
-    return {"command": list(command), "duration_s": duration_s, "fell": r.fell, "tripped": r.tripped,
-            "mean_velocity": mean.tolist(), "speed_error": float(abs(mean[0] - command[0]))}
+    """eval-policy's walk trial, on the ekf estimate: falls and the true mean velocity."""
+    settings = EvalSettings(walk_command=command, walk_duration_s=duration_s, settle_s=settle_s, seed=seed)
+    return evaluate_walk(with_ekf(cfg), settings)
