@@ -47,6 +47,9 @@ class SensorFrame(Message):
     q: PerJoint = field(metadata=_doc("joint positions, rad"))
     dq: PerJoint = field(metadata=_doc("joint velocities, rad/s"))
     tau: PerJoint = field(metadata=_doc("joint torques applied, N·m"))
+    command_tick: int = field(default=-1, metadata=_doc("tick of the last joint command the bridge applied (-1: none)"))
+    bridge_fault: str = field(default="", metadata=_doc(
+        "why the bridge is not following commands (e.g. its command timeout: damping on its own); '' when fine"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,6 +107,7 @@ class TwistCommand(Message):
     vx: float = field(metadata=_doc("forward, m/s"))
     vy: float = field(metadata=_doc("left, m/s"))
     wz: float = field(metadata=_doc("yaw rate, rad/s"))
+    source: str = field(default="", metadata=_doc("who sends it (console id, script name)"))
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,6 +127,16 @@ class Heartbeat(Message):
 
 
 @dataclass(frozen=True, slots=True)
+class OperatorRequest(Message):
+    """A console asks to take or give up control, or to arm or disarm the attack."""
+
+    action: Literal["claim", "release", "arm_attack", "disarm_attack"] = field(metadata=_doc(
+        "claim: become the operator (a takeover if another console is); release: give control up; "
+        "arm_attack / disarm_attack: attacks apply only while armed"))
+    source: str = field(metadata=_doc("console id"))
+
+
+@dataclass(frozen=True, slots=True)
 class Status(Message):
     """The daemon's state, once per tick."""
 
@@ -135,13 +149,15 @@ class Status(Message):
     estimator_healthy: bool = field(metadata=_doc("the estimate's health flag"))
     attack_armed: bool = field(metadata=_doc("an attack is armed by the operator"))
     trip_rule: str = field(default="", metadata=_doc("the rule that latched damp, if any"))
+    operator: str = field(default="", metadata=_doc("the console in charge ('' none: any sender commands)"))
+    watchdog: bool = field(default=True, metadata=_doc("the watchdog's rules are on (off: sim comparison runs)"))
 
 
 @dataclass(frozen=True, slots=True)
 class Event(Message):
     """Something that happened: a mode change, a trip, a reset, an attack, a marker."""
 
-    kind: Literal["mode", "trip", "reset", "attack", "marker", "refused", "fault", "fall"]
+    kind: Literal["mode", "trip", "reset", "attack", "marker", "refused", "fault", "fall", "operator"]
     rule: str = field(default="", metadata=_doc("trip: the watchdog rule; mode: the new mode; refused: what"))
     value: float = field(default=0.0, metadata=_doc("the measured value that tripped"))
     threshold: float = field(default=0.0, metadata=_doc("the threshold it crossed"))

@@ -41,6 +41,9 @@ class Inbox(Generic[M]):
         self.malformed = 0
         self.overflowed = 0
         self.last_error = ""
+        # Called with each decoded message on the delivering thread, after it is stored: for what cannot
+        # wait for the next tick (an e-stop wakes the daemon; a heartbeat is stamped as it arrives).
+        self.listener: Callable[[M], None] | None = None
         self._lock = threading.Lock()
         self._queue: collections.deque[M] = collections.deque(maxlen=1 if keep == "latest" else ALL_QUEUE_LIMIT)
 
@@ -61,6 +64,11 @@ class Inbox(Generic[M]):
                 self.overflowed += 1
             self._queue.append(msg)
             self.received += 1
+        if self.listener is not None:
+            try:
+                self.listener(msg)
+            except Exception:  # the sender's thread (Zenoh's, or a publisher in process) must not see it
+                log.exception("listener on %s failed", self.key)
 
     def latest(self) -> M | None:
         """The newest message received, or None if none yet (it stays until replaced)."""

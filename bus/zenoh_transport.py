@@ -28,7 +28,7 @@ log = logging.getLogger("locokit.bus")
 # own priority pipeline and skip batching. They also block rather than drop: on a fresh link the
 # express real-time queue (2 slots) dropped 2 of 4 back-to-back puts in ~2 % of trials, and a
 # dropped damp request is not acceptable; these keys are low-rate and sent by the console, not the tick.
-URGENT_SUFFIXES = ("/heartbeat", "/mode")
+URGENT_SUFFIXES = ("/heartbeat", "/mode", "/operator")
 # The joint command is sent the moment it is put (no batching) at interactive priority, but drops
 # rather than blocks: the tick must never wait on the link, and the next tick sends a newer command.
 COMMAND_SUFFIXES = ("/joint_command",)

@@ -6,6 +6,7 @@ lockstep physics and a real-time inline bridge are driven by the same loop code.
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable
 from typing import Protocol
@@ -22,6 +23,9 @@ class Clock(Protocol):
 
     def on_advance(self, listener: Listener) -> None:
         """Call `listener(now)` every time the clock has advanced."""
+
+    def wait_until(self, t: float, wake: threading.Event) -> bool:
+        """Like `sleep_until`, but return True early (without advancing) if `wake` is set first."""
 
 
 class SimClock:
@@ -43,6 +47,11 @@ class SimClock:
                 listener(t)
             self._t = float(t)
         return 0.0
+
+    def wait_until(self, t: float, wake: threading.Event) -> bool:
+        # Simulated time has no "meanwhile": whatever was sent arrived before this tick.
+        self.sleep_until(t)
+        return False
 
 
 class WallClock:
@@ -69,6 +78,16 @@ class WallClock:
         for listener in self._listeners:
             listener(now)
         return max(0.0, now - t)
+
+    def wait_until(self, t: float, wake: threading.Event) -> bool:
+        remaining = t - self.now()
+        if remaining > self._spin_s and wake.wait(remaining - self._spin_s):
+            return True
+        while self.now() < t:
+            if wake.is_set():
+                return True
+        self.sleep_until(t)  # now due: runs the listeners
+        return False
 
 
 CLOCKS = {"sim": "deploy.clock:SimClock", "wall": "deploy.clock:WallClock"}

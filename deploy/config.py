@@ -16,6 +16,7 @@ from typing import Any, Literal
 from bus.errors import ConfigError
 from bus.records import build
 from bus.zenoh_transport import ZenohConfig
+from deploy.watchdog import WatchdogConfig
 from estimator.leg_odometry import EstimatorConfig
 from sim_bridge.bridge import SimConfig
 from sim_bridge.imu import ImuNoise
@@ -67,6 +68,7 @@ class RobotConfig:
     stand: StandConfig = field(default_factory=StandConfig)
     damp: DampConfig = field(default_factory=DampConfig)
     sim: SimSection = field(default_factory=SimSection)
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)  # the rules' thresholds (docs/safety.md)
     fall_tilt_deg: float = 60.0
 
     def __post_init__(self) -> None:
@@ -105,6 +107,9 @@ class DaemonConfig:
     # Real-time runs: SCHED_FIFO priority of the tick thread (1..99), as ros2_control's node asks for
     # (50); 0 keeps normal scheduling. Needs root or CAP_SYS_NICE: without, a warning and normal scheduling.
     realtime_priority: int = 50
+    # "off" only for comparison runs in simulation (let it fall): a hardware bridge refuses it. The e-stop,
+    # exceptions and non-finite values still damp with it off.
+    watchdog: Literal["on", "off"] = "on"
 
     def __post_init__(self) -> None:
         if not 0.001 <= self.control_period_s <= 0.1:
@@ -127,6 +132,8 @@ class BusConfig:
     # The sim also listens (any port) so that gossip can introduce other peers, e.g. a console, to it.
     sim: ZenohConfig = field(default_factory=lambda: ZenohConfig(listen=("tcp/127.0.0.1:0",),
                                                                  connect=("tcp/127.0.0.1:7447",)))
+    # The operator console (`locokit console`), on the robot or over SSH: it needs only the daemon.
+    console: ZenohConfig = field(default_factory=lambda: ZenohConfig(connect=("tcp/127.0.0.1:7447",)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,7 +188,11 @@ def load_robot_config(path: Path) -> RobotConfig:
     return build(RobotConfig, _read_toml(path), str(path))
 
 
-def load_run_config(path: Path | str, *, policy: str | None = None, estimator: str | None = None) -> RunConfig:
+SIM_BRIDGES = ("mujoco",)   # bridge kinds with no real robot behind them
+
+
+def load_run_config(path: Path | str, *, policy: str | None = None, estimator: str | None = None,
+                    watchdog: str | None = None) -> RunConfig:
     """Load a run config and its robot file; CLI overrides make a new, re-validated object."""
     path = Path(path).resolve()
     run = build(_RunFile, _read_toml(path), str(path))
@@ -191,6 +202,12 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
         if estimator not in ("ekf", "truth"):
             raise ConfigError(f"--estimator: expected ekf or truth, got {estimator!r}")
         run = dataclasses.replace(run, daemon=dataclasses.replace(run.daemon, estimator=estimator))
+    if watchdog is not None:
+        if watchdog not in ("on", "off"):
+            raise ConfigError(f"--watchdog: expected on or off, got {watchdog!r}")
+        run = dataclasses.replace(run, daemon=dataclasses.replace(run.daemon, watchdog=watchdog))
+    if run.daemon.watchdog == "off" and run.bridge.kind not in SIM_BRIDGES:
+        raise ConfigError(f"{path}: watchdog off is for simulation only; the {run.bridge.kind} bridge refuses it")
     robot_file = (path.parent / run.robot).resolve()
     robot = load_robot_config(robot_file)
     cfg = RunConfig(path=path, robot_file=robot_file, robot_id=run.robot_id, robot=robot,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -16,13 +17,15 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from bus import topics
-from bus.errors import ConfigError, LocokitError
+from bus.errors import BridgeError, ConfigError, LocokitError
 from bus.joint_order import JointOrder
 from bus.messages import (
     Event,
     GroundTruth,
+    Heartbeat,
     JointCommand,
     ModeRequest,
+    OperatorRequest,
     Perturbation,
     SensorFrame,
     Status,
@@ -32,7 +35,9 @@ from deploy.clock import Clock
 from deploy.config import RunConfig
 from deploy.modes import ModeMachine
 from deploy.observation import ObservationBuilder, tilt_rad
+from deploy.operator import OperatorGate
 from deploy.run_stats import RunStats
+from deploy.watchdog import Trip, Watchdog
 from estimator.truth import estimate_from_truth
 
 if TYPE_CHECKING:
@@ -56,6 +61,7 @@ class Stack:
     lockstep: bool
     closers: list = field(default_factory=list)
     monitor: Any = None           # where state, status, events go (deploy.rt_publisher): inline or threaded
+    watchdog: Watchdog | None = None  # None: --watchdog off (sim comparison runs only)
 
     def close(self) -> None:
         for close in reversed(self.closers):
@@ -84,22 +90,33 @@ class Daemon:
         self.twist = np.array(twist, dtype=np.float64)
         self.stats = RunStats(self.period)
         self.trip_rule = ""
+        self.watchdog = stack.watchdog
+        self.gate = OperatorGate()
+        self.attack_armed = False
+        self.refused_twists = 0        # twists from a console that is not the operator
         self._stand_from: np.ndarray | None = None
         self._stand_t0 = 0.0
         self._startup_walk = target_mode == "walk"  # once: stand, then walk when the ramp is done
         self._last_frame: SensorFrame | None = None
+        self._last_estimate = None
         self._next_deadline: float | None = None
         self._frame_order = JointOrder(self.joint_names)
         self._key = {name: topics.key(cfg.robot_id, name) for name in topics.TOPICS}
         tr = stack.transport
         self._monitor = stack.monitor
-        self._twist_inbox = tr.subscribe(self._key["twist"], TwistCommand, "latest")
+        self._twist_inbox = tr.subscribe(self._key["twist"], TwistCommand, "all")
         self._mode_inbox = tr.subscribe(self._key["mode"], ModeRequest, "all")
+        self._operator_inbox = tr.subscribe(self._key["operator"], OperatorRequest, "all")
+        # An e-stop does not wait for the next tick: its arrival wakes the loop (real time), which damps at once.
+        self._wake = threading.Event()
+        self._mode_inbox.listener = lambda req: self._wake.set() if req.mode == "damp" else None
+        # Heartbeats are stamped on our clock as they arrive, so their age is not rounded up to a tick.
+        self._heartbeat_inbox = tr.subscribe(self._key["heartbeat"], Heartbeat, "latest")
+        self._heartbeat_inbox.listener = lambda hb: self.gate.heard(hb.source, stack.clock.now())
         # Only an in-process bridge that can push bodies takes perturbations from the daemon; `locokit sim`
         # subscribes to them itself, and a hardware bridge has no way to apply them.
         self._apply_wrench = getattr(stack.bridge, "apply_wrench", None) if stack.publish_inputs else None
         self._perturbation_inbox = tr.subscribe(self._key["perturbation"], Perturbation, "all")
-        self._twist_seen = 0
         self.policy = stack.policy
         if self.policy is not None:
             c = self.policy.contract
@@ -131,7 +148,9 @@ class Daemon:
         while k < n_ticks:
             deadline = t0 + k * self.period
             try:
-                clock.sleep_until(deadline)
+                while clock.wait_until(deadline, self._wake):
+                    self._wake.clear()
+                    self._estop_now(clock.now())
                 started = clock.now()
                 c0 = time.perf_counter_ns()
                 self.tick(started)
@@ -151,6 +170,8 @@ class Daemon:
                 log.warning("overrun: tick %d took %.1f ms, skipped %d deadline(s)",
                             self.tick_count, compute_s * 1e3, missed)
             self.stats.record_timing(started, compute_s, missed)
+            if self.watchdog is not None and not self.stack.lockstep:
+                self.watchdog.record_overrun(missed)
         self._next_deadline = t0 + k * self.period
         return self.stats.summary(
             ticks=self.tick_count, sim_time_s=clock.now() - t0, wall_time_s=time.perf_counter() - wall0,
@@ -159,34 +180,73 @@ class Daemon:
     def tick(self, t: float) -> None:
         """One control tick at time `t` on the daemon's clock."""
         truth: GroundTruth | None = None
+        estimate = None
         command: JointCommand | None = None
+        wd = self.watchdog
         try:
-            frame = self.stack.bridge.read()
-            self._last_frame = frame
-            q, dq = self._joint_state(frame)
-            truth = self.stack.truth.ground_truth() if self.stack.truth is not None else None
-            ekf = self.stack.estimator
-            estimate = estimate_from_truth(truth) if ekf is None else ekf.update(frame)
-            if not estimate.healthy and self.mode in ("stand", "walk"):
-                self._trip("estimator", t, value=estimate.nis_mean, threshold=ekf.config.health.divergence_nis,
-                           detail=f"estimator unhealthy: {ekf.diagnosis()}")
+            frame = self._read(t)
+            if frame is not None:
+                q, dq = self._joint_state(frame)
+                if wd is not None:
+                    self._check(wd.check_inputs(t, self.tick_count, frame, q, dq), t)
+                truth = self.stack.truth.ground_truth() if self.stack.truth is not None else None
+                ekf = self.stack.estimator
+                estimate = estimate_from_truth(truth) if ekf is None else ekf.update(frame)
+                self._last_estimate = estimate
+                if wd is not None and self.mode in ("stand", "walk"):
+                    if not estimate.healthy:
+                        self._trip("estimator", t, value=estimate.nis_mean,
+                                   threshold=ekf.config.health.divergence_nis,
+                                   detail=f"estimator unhealthy: {ekf.diagnosis()}")
+                    ramp_done = self.mode == "walk" or t - self._stand_t0 >= self.robot.stand.ramp_s
+                    tau = frame.tau[self._frame_order.indices(frame.joint_names)]
+                    self._check(wd.check_motion(estimate, q, tau, joint_limits=ramp_done), t)
             self._operator_inputs(t)
-            command = self._command(t, q, dq, estimate)
-            command = self.stack.bridge.write(command)
+            if wd is not None:
+                self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator), t)
+                self._check(wd.check_overruns(), t)
+            if frame is None or self.mode == "damp":
+                command = self._safe_damping(t)
+            else:
+                command = self._command(t, q, dq, estimate)
+                command = self.stack.bridge.write(command)
         except Exception as exc:  # any fault ends in damp, with its cause on the bus
             log.exception("tick %d failed", self.tick_count)
-            self._trip("exception", t, detail=f"{type(exc).__name__}: {exc}")
+            rule = "bridge_fault" if isinstance(exc, BridgeError) else "exception"
+            self._trip(rule, t, detail=f"{type(exc).__name__}: {exc}")
             command = self._safe_damping(t)
-            estimate = None
         self._publish(t, truth, estimate, command)
         self._monitor.flush()
         self.tick_count += 1
 
+    def _read(self, t: float) -> SensorFrame | None:
+        try:
+            frame = self.stack.bridge.read()
+        except BridgeError as exc:  # no frame at all: nothing to estimate from, so damp
+            self._trip("bridge_fault", t, detail=f"reading the bridge: {exc}")
+            return None
+        self._last_frame = frame
+        return frame
+
+    def _estop_now(self, t: float) -> None:
+        """Between ticks: an e-stop arrived. Damp now rather than at the next tick (up to a period later)."""
+        was = self.mode
+        self._mode_requests(t)
+        if self.mode == "damp" and was != "damp":
+            command = self._safe_damping(t)
+            if command is not None and self.stack.publish_inputs:
+                self._monitor.publish(self._key["joint_command"], command)
+            self._monitor.flush()
+
+    def _check(self, trip: Trip | None, t: float) -> None:
+        if trip is not None:
+            self._trip(trip.rule, t, value=trip.value, threshold=trip.threshold, detail=trip.detail)
+
     # -- per-tick parts --------------------------------------------------------------------
     def _operator_inputs(self, t: float) -> None:
-        for req in self._mode_inbox.take():
-            self._startup_walk = False  # an operator has taken charge of the modes
-            self._request(req.mode, f"operator request from {req.source or 'unknown'}")
+        for req in self._operator_inbox.take():
+            self._operator_request(req, t)
+        self._mode_requests(t)
         for p in self._perturbation_inbox.take():
             if self._apply_wrench is None:
                 if self.stack.publish_inputs:  # in process, and the bridge cannot apply it
@@ -197,13 +257,51 @@ class Daemon:
                 self._apply_wrench(p.body, p.force, p.torque)
             except LocokitError as exc:
                 self._event(Event(t=t, tick=self.tick_count, kind="refused", rule="perturbation", detail=str(exc)))
-        if self._twist_inbox.received != self._twist_seen:
-            self._twist_seen = self._twist_inbox.received
-            msg = self._twist_inbox.latest()
-            self.twist = np.array([msg.vx, msg.vy, msg.wz])
+        for msg in self._twist_inbox.take():
+            if self.gate.accepts(msg.source):
+                self.twist = np.array([msg.vx, msg.vy, msg.wz])
+            else:
+                self.refused_twists += 1
         if self._startup_walk and self.mode == "stand" and t - self._stand_t0 >= self.robot.stand.ramp_s:
             self._startup_walk = False
             self._request("walk", "startup: stand ramp done")
+
+    def _mode_requests(self, t: float) -> None:
+        for req in self._mode_inbox.take():
+            source = req.source or "unknown"
+            # An e-stop counts from anyone; everything else only from the operator, once one is in charge.
+            if req.mode != "damp" and not self.gate.accepts(req.source):
+                self._event(Event(t=t, tick=self.tick_count, kind="refused", rule="operator",
+                                  detail=f"{req.mode} from {source!r}: {self.gate.operator!r} is the operator"))
+                continue
+            if req.mode == "reset" and self.mode == "damp" and self.watchdog is not None:
+                reasons = self.watchdog.persisting(t, self.tick_count, self._last_frame, self._last_estimate,
+                                                   self.gate.heartbeat_age(t), self.gate.operator)
+                if reasons:
+                    self._event(Event(t=t, tick=self.tick_count, kind="refused", rule="reset",
+                                      detail="the cause persists: " + "; ".join(reasons)))
+                    continue
+            self._startup_walk = False  # an operator has taken charge of the modes
+            self._request(req.mode, f"operator request from {source}")
+
+    def _operator_request(self, req: OperatorRequest, t: float) -> None:
+        decision = self.gate.request(req.action, req.source, t)
+        if not decision.accepted:
+            self._event(Event(t=t, tick=self.tick_count, kind="refused", rule=decision.rule, detail=decision.detail))
+        elif req.action in ("arm_attack", "disarm_attack"):
+            armed = req.action == "arm_attack"
+            if armed == self.attack_armed:
+                self._event(Event(t=t, tick=self.tick_count, kind="refused", rule="attack",
+                                  detail=f"{req.action}: already {'armed' if armed else 'disarmed'}"))
+            else:
+                self.attack_armed = armed
+                self._event(Event(t=t, tick=self.tick_count, kind="attack", rule="armed" if armed else "disarmed",
+                                  detail=decision.detail))
+        else:
+            self._event(Event(t=t, tick=self.tick_count, kind="operator", rule=decision.rule,
+                              detail=decision.detail))
+            if decision.rule == "release" and self.mode in ("stand", "walk"):
+                self._trip("operator", t, detail=f"the operator released control in {self.mode}")
 
     def _joint_state(self, frame: SensorFrame) -> tuple[np.ndarray, np.ndarray]:
         """q, dq in the robot config's joint order, whatever order the bridge sends."""
@@ -227,28 +325,35 @@ class Daemon:
                 base_lin_vel_body=estimate.base_lin_vel_body, base_ang_vel_body=estimate.base_ang_vel_body,
                 base_quat_wxyz=estimate.base_quat, command_vxvywz=command, q=q, dq=dq,
             )
-            action = self.policy.act(obs)
-            if not np.all(np.isfinite(action)):
-                raise FloatingPointError(f"policy returned a non-finite action {action.tolist()}")
+            # A nan must never reach the policy or the motors, watchdog on or off.
+            trip = Watchdog.check_values("observation", obs)
+            if trip is None:
+                action = self.policy.act(obs)
+                trip = Watchdog.check_values("policy action", action)
+            if trip is not None:
+                self._check(trip, t)
+                return self._damping(t, q)
             clipped = np.clip(action, -self.policy.contract.action_clip, self.policy.contract.action_clip)
             self.obs.record_action(clipped)
             return self._joint_command(t, self.obs.joint_targets(clipped), zeros, self.policy_kp, self.policy_kd)
-        # idle and damp both damp: kp 0, kd > 0 (only damp is latched)
-        return self._joint_command(t, q.copy(), zeros, zeros, np.full(n, self.robot.damp.kd))
+        return self._damping(t, q)  # idle and damp both damp (only damp is latched)
+
+    def _damping(self, t: float, q: np.ndarray) -> JointCommand:
+        n = len(self.joint_names)
+        return self._joint_command(t, q.copy(), np.zeros(n), np.zeros(n), np.full(n, self.robot.damp.kd))
 
     def _joint_command(self, t, q_des, dq_des, kp, kd) -> JointCommand:
         return JointCommand(t=t, tick=self.tick_count, joint_names=self.joint_names, q_des=q_des, dq_des=dq_des,
                             kp=kp, kd=kd, tau_ff=np.zeros(len(self.joint_names)))
 
     def _safe_damping(self, t: float) -> JointCommand | None:
-        n = len(self.joint_names)
+        """Damping to the bridge, whatever state the tick is in; None if the bridge cannot take it."""
         try:
             q = self._joint_state(self._last_frame)[0] if self._last_frame is not None else self.default_q.copy()
         except ValueError:
             q = self.default_q.copy()
-        cmd = self._joint_command(t, q, np.zeros(n), np.zeros(n), np.full(n, self.robot.damp.kd))
         try:
-            return self.stack.bridge.write(cmd)
+            return self.stack.bridge.write(self._damping(t, q))
         except Exception:  # the bridge itself is broken: it damps on its own after its timeout
             log.exception("could not send damping to the bridge")
             return None
@@ -268,6 +373,8 @@ class Daemon:
             self.trip_rule = ""
             if self.stack.estimator is not None and what == "reset":
                 self.stack.estimator.reset()  # a diverged estimate is not carried past the operator's reset
+            if self.watchdog is not None and what == "reset":
+                self.watchdog.reset()
         kind = "reset" if what == "reset" else "mode"
         self._event(Event(t=t, tick=self.tick_count, kind=kind, rule=tr.new, detail=f"{tr.old} -> {tr.new}: {cause}"))
 
@@ -302,7 +409,8 @@ class Daemon:
             period_error_ms=timing["period_error_ms"], compute_ms=timing["compute_ms"],
             missed_deadlines=self.stats.missed, tilt_rad=tilt,
             estimator_healthy=bool(estimate.healthy) if estimate is not None else False,
-            attack_armed=False, trip_rule=self.trip_rule,
+            attack_armed=self.attack_armed, trip_rule=self.trip_rule, operator=self.gate.operator,
+            watchdog=self.watchdog is not None,
         ))
         if truth is not None:
             settled = self.mode == "stand" and t - self._stand_t0 >= self.robot.stand.ramp_s + SETTLE_S

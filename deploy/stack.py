@@ -57,6 +57,23 @@ def make_estimator(cfg: RunConfig):
     return LegOdometryEstimator(cfg.robot.estimator, kin)
 
 
+def make_watchdog(cfg: RunConfig):
+    """The watchdog on the robot's URDF limits, or None with `watchdog = "off"` (sim only, checked at load)."""
+    if cfg.daemon.watchdog == "off":
+        return None
+    from deploy.watchdog import JointLimits, Watchdog
+    from estimator.kinematics import urdf_joint_limits
+    from sim_bridge.model import urdf_path
+
+    m = cfg.robot.model
+    try:
+        lower, upper, effort = urdf_joint_limits(urdf_path(m.urdf_package, m.urdf_file), cfg.robot.joint_names)
+    except ValueError as exc:
+        raise ConfigError(f"{cfg.robot_file}: joint limits: {exc}") from None
+    return Watchdog(cfg.robot.watchdog, JointLimits(lower, upper, effort), cfg.robot.joint_names,
+                    cfg.daemon.control_period_s)
+
+
 def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int) -> Stack:
     """Open every part of the run's combination; the caller closes it with `Stack.close()`."""
     policy = None
@@ -73,7 +90,7 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int) -> Stack:
     transport = transport_cls() if lockstep else transport_cls(cfg.bus.daemon)
     estimator = make_estimator(cfg)
     stack = Stack(bridge=None, clock=None, transport=transport, truth=None, policy=policy, estimator=estimator,
-                  publish_inputs=inline, lockstep=lockstep, closers=[transport.close])
+                  publish_inputs=inline, lockstep=lockstep, closers=[transport.close], watchdog=make_watchdog(cfg))
     try:
         # Lockstep publishes in line, so a run's log is in tick order and reproducible.
         stack.monitor = (InlinePublisher if lockstep else ThreadedPublisher)(transport)

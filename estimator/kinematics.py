@@ -23,6 +23,17 @@ class LegState:
     jacobian: np.ndarray       # (n_feet, 3, 3) d foot_pos / d q_leg, columns in `leg_joints` order
 
 
+def urdf_joint_limits(urdf: Path | str, joint_names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(lower, upper, effort) per joint in `joint_names` order: the URDF's <limit>, as Pinocchio reads it."""
+    model = pin.buildModelFromUrdf(str(urdf))
+    index = {model.names[i]: model.joints[i].idx_q for i in range(1, model.njoints)}
+    missing = [j for j in joint_names if j not in index]
+    if missing:
+        raise ValueError(f"joints {missing} are not in {urdf}")
+    iq = np.array([index[j] for j in joint_names])
+    return (model.lowerPositionLimit[iq].copy(), model.upperPositionLimit[iq].copy(), model.effortLimit[iq].copy())
+
+
 class LegKinematics:
     """Foot positions, velocities and leg Jacobians in the base frame."""
 

@@ -59,6 +59,7 @@ class MujocoBridge:
         self._cmd = np.zeros((5, n))  # q_des, dq_des, kp, kd, tau_ff, robot joint order
         self._tau = np.zeros(n)
         self._last_cmd_time = -math.inf
+        self._command_tick = -1
         self._last_read_time = 0.0
         self._steps = 0
         self._opened = False
@@ -79,6 +80,9 @@ class MujocoBridge:
         self._cmd[:] = 0.0
         self._cmd[3] = self.config.timeout_damping_kd
         self._steps = 0
+        self._last_cmd_time = -math.inf
+        self._command_tick = -1
+        self.timed_out = False
         self._last_read_time = self.data.time
         self._opened = True
 
@@ -147,8 +151,17 @@ class MujocoBridge:
             dq += self._rng.normal(0.0, self.config.joint_vel_noise_std, dq.shape)
         return SensorFrame(
             t=float(d.time), tick=self._steps, imu_quat=quat, gyro=gyro, accel=accel,
-            joint_names=self.joint_names, q=q, dq=dq, tau=self._tau.copy(),
+            joint_names=self.joint_names, q=q, dq=dq, tau=self._tau.copy(), command_tick=self._command_tick,
+            bridge_fault=self.fault,
         )
+
+    @property
+    def fault(self) -> str:
+        """Why the bridge is not following commands ('' when it is, or before the first command)."""
+        if self.timed_out and self._command_tick >= 0:
+            return (f"no joint command for {self.config.command_timeout_s * 1e3:.0f} ms: damping on its own "
+                    f"(kd {self.config.timeout_damping_kd})")
+        return ""
 
     def write(self, cmd: JointCommand) -> JointCommand:
         """Accept a command (any joint order, by name); returns it as applied, in robot order."""
@@ -164,6 +177,7 @@ class MujocoBridge:
         fields[2:4] = np.maximum(fields[2:4], 0.0)  # negative gains would push the robot away
         self._cmd = fields
         self._last_cmd_time = float(self.data.time)
+        self._command_tick = int(cmd.tick)
         self.timed_out = False
         return JointCommand(
             t=cmd.t, tick=cmd.tick, joint_names=self.joint_names, q_des=fields[0], dq_des=fields[1],

@@ -18,6 +18,7 @@ from bus.errors import ConfigError, TransportError
 from bus.records import build
 from bus.topics import TOPICS, key
 from bus.zenoh_transport import ZenohConfig, ZenohTransport, zenoh_config
+from tests.samples import sample_message
 
 DEADLINE_S = 5.0
 JOINTS = ("FL_hip_joint", "FL_thigh_joint")
@@ -54,35 +55,8 @@ def pair() -> Iterator[tuple[ZenohTransport, ZenohTransport]]:
 
 
 def example(msg_type: type, tick: int = 7) -> object:
-    """A small valid message of each type on the bus."""
-    v3, n = np.array([0.1, -0.2, 0.3]), len(JOINTS)
-    per_joint = np.arange(n, dtype=np.float64) + tick
-    contact = np.array([True, False, True, True])
-    base = {"t": tick * 0.02, "tick": tick}
-    fields: dict[type, dict] = {
-        m.SensorFrame: dict(imu_quat=np.array([1.0, 0, 0, 0]), gyro=v3, accel=np.array([0, 0, 9.81]),
-                            joint_names=JOINTS, q=per_joint, dq=-per_joint, tau=per_joint * 2),
-        m.JointCommand: dict(joint_names=JOINTS, q_des=per_joint, dq_des=per_joint * 0, kp=per_joint + 20,
-                             kd=per_joint * 0 + 0.5, tau_ff=per_joint * 0),
-        m.GroundTruth: dict(base_pos=v3, base_quat=np.array([1.0, 0, 0, 0]), base_lin_vel_world=v3,
-                            base_lin_vel_body=v3, base_ang_vel_body=v3, foot_names=FEET, foot_contact=contact,
-                            base_contact=False),
-        m.StateEstimate: dict(base_pos=v3, base_quat=np.array([1.0, 0, 0, 0]), base_lin_vel_world=v3,
-                              base_lin_vel_body=v3, base_ang_vel_body=v3, foot_names=FEET, foot_contact=contact,
-                              estimator="ekf", healthy=True, nis=1.5, nis_mean=1.0, gated=0, rejected=0,
-                              foot_force=np.array([40.0, 0.0, 40.0, 40.0]), velocity_std=v3, gyro_bias=v3,
-                              accel_bias=v3),
-        m.TwistCommand: dict(vx=0.5, vy=0.0, wz=-0.1),
-        m.ModeRequest: dict(mode="damp", source="console"),
-        m.Heartbeat: dict(source="console", seq=tick),
-        m.Status: dict(mode="walk", loop_rate_hz=50.0, period_error_ms=0.1, compute_ms=1.2, missed_deadlines=0,
-                       tilt_rad=0.05, estimator_healthy=True, attack_armed=False),
-        m.Event: dict(kind="trip", rule="tilt", value=0.9, threshold=0.8, detail="tilt above limit"),
-        m.AttackFrame: dict(armed=True, command=v3, orientation_error=v3 * 0.1, base_force=v3 * 10,
-                            foot_forces=np.zeros((4, 3))),
-        m.Perturbation: dict(body="trunk", force=v3 * 5, torque=v3 * 0),
-    }
-    return msg_type(**base, **fields[msg_type])
+    """A small valid message of each type on the bus, stamped with `tick`."""
+    return dataclasses.replace(sample_message(msg_type), t=tick * 0.02, tick=tick)
 
 
 def assert_same(got: object, want: object) -> None:

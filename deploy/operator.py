@@ -1,0 +1,58 @@
+"""One operator at a time: which console is in charge, and how fresh its heartbeat is.
+
+Pure bookkeeping, like the mode machine. Until a console claims control, commands from any
+sender are accepted (scripts, tests, lockstep campaigns). Once one has, only that console's
+mode, twist and arming requests count; an e-stop (`damp`) is accepted from anyone, always.
+A second console takes over only by claiming explicitly, and every change is an event.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    accepted: bool
+    rule: str         # the Event rule: claim, takeover, release, arm_attack, disarm_attack, or what was refused
+    detail: str
+
+
+class OperatorGate:
+    def __init__(self) -> None:
+        self.operator = ""
+        self._since: float | None = None           # when the operator claimed (its heartbeat age starts there)
+        self._heard: dict[str, float] = {}         # console id -> our clock when its last heartbeat arrived
+
+    def heard(self, source: str, t: float) -> None:
+        """A heartbeat from `source` arrived at `t` (on the daemon's clock)."""
+        self._heard[source] = t
+
+    def heartbeat_age(self, t: float) -> float | None:
+        """Seconds since the operator's last heartbeat (or its claim, if none since); None: no operator."""
+        if not self.operator:
+            return None
+        last = max(self._heard.get(self.operator, -1e300), self._since if self._since is not None else -1e300)
+        return t - last
+
+    def accepts(self, source: str) -> bool:
+        return not self.operator or source == self.operator
+
+    def request(self, action: str, source: str, t: float) -> Decision:
+        """claim, release, arm_attack or disarm_attack from console `source` at time `t`."""
+        if action in ("claim", "release") and not source:
+            return Decision(False, "operator", f"{action}: a console must say who it is (empty source)")
+        if action == "claim":
+            if source == self.operator:
+                return Decision(False, "operator", f"claim: {source!r} is already the operator")
+            previous, self.operator, self._since = self.operator, source, t
+            if previous:
+                return Decision(True, "takeover", f"{source!r} took over from {previous!r}")
+            return Decision(True, "claim", f"{source!r} is the operator")
+        if not self.accepts(source) or (action == "release" and not self.operator):
+            who = repr(self.operator) if self.operator else "no console"
+            return Decision(False, "operator", f"{action} from {source!r}: {who} is the operator")
+        if action == "release":
+            self.operator, self._since = "", None
+            return Decision(True, "release", f"{source!r} released control")
+        return Decision(True, action, f"by {source or 'unknown'!r}")
