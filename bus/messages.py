@@ -130,9 +130,9 @@ class Heartbeat(Message):
 class OperatorRequest(Message):
     """A console asks to take or give up control, or to arm or disarm the attack."""
 
-    action: Literal["claim", "release", "arm_attack", "disarm_attack"] = field(metadata=_doc(
-        "claim: become the operator (a takeover if another console is); release: give control up; "
-        "arm_attack / disarm_attack: attacks apply only while armed"))
+    action: Literal["claim", "take_over", "release", "arm_attack", "disarm_attack"] = field(metadata=_doc(
+        "claim: become the operator if none is; take_over: become it even if another console is (an event); "
+        "release: give control up; arm_attack / disarm_attack: attacks apply only while armed"))
     source: str = field(metadata=_doc("console id"))
 
 

@@ -366,6 +366,10 @@ class Daemon:
             return
         if tr.new == "stand":
             self._stand_from, self._stand_t0 = None, t
+            if tr.old == "idle" and self.stack.estimator is not None:
+                # Idle is damped and at rest; lying there with unloaded feet the filter has had no leg updates,
+                # so its velocity uncertainty grew without bound. Standing up starts from a fresh estimate.
+                self.stack.estimator.reset()
         if tr.new == "walk":
             self.policy.reset()
             self.obs.reset()

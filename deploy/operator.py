@@ -3,7 +3,8 @@
 Pure bookkeeping, like the mode machine. Until a console claims control, commands from any
 sender are accepted (scripts, tests, lockstep campaigns). Once one has, only that console's
 mode, twist and arming requests count; an e-stop (`damp`) is accepted from anyone, always.
-A second console takes over only by claiming explicitly, and every change is an event.
+A second console takes over only explicitly (`take_over`; `claim` is refused while another
+console is in charge), and every change is an event.
 """
 
 from __future__ import annotations
@@ -39,12 +40,16 @@ class OperatorGate:
         return not self.operator or source == self.operator
 
     def request(self, action: str, source: str, t: float) -> Decision:
-        """claim, release, arm_attack or disarm_attack from console `source` at time `t`."""
-        if action in ("claim", "release") and not source:
+        """claim, take_over, release, arm_attack or disarm_attack from console `source` at time `t`."""
+        if action in ("claim", "take_over", "release") and not source:
             return Decision(False, "operator", f"{action}: a console must say who it is (empty source)")
-        if action == "claim":
+        if action in ("claim", "take_over"):
             if source == self.operator:
-                return Decision(False, "operator", f"claim: {source!r} is already the operator")
+                return Decision(False, "operator", f"{action}: {source!r} is already the operator")
+            if action == "claim" and self.operator:
+                # Two consoles starting together both claim a free robot: the second must not take it silently.
+                return Decision(False, "operator", f"claim from {source!r}: {self.operator!r} is the operator "
+                                "(take_over replaces it)")
             previous, self.operator, self._since = self.operator, source, t
             if previous:
                 return Decision(True, "takeover", f"{source!r} took over from {previous!r}")

@@ -31,16 +31,18 @@ CONDITIONS = ("tilt", "ang_rate", "fall_predict", "stale_sensors", "stale_comman
 class WatchdogConfig:
     """The robot file's [watchdog] table. Angles in degrees in the file, as operators think of them."""
 
-    tilt_deg: float = 35.0               # angle of projected gravity from the base's -z
-    ang_rate_rad_s: float = 4.0          # norm of the base angular rate
-    # Predictive fall check: tilt + tilt rate × horizon (tilting further only) above this angle, once the
-    # tilt itself is past a floor (below it, fast sway is the gait's, not a fall).
-    fall_predict_horizon_s: float = 0.2
+    tilt_deg: float = 50.0               # angle of projected gravity from the base's -z
+    ang_rate_rad_s: float = 6.5          # norm of the base angular rate
+    # Predictive fall check: tilt + tilt rate × horizon (tilting further only) at or above this angle, once the
+    # tilt itself is past a floor (0: no floor).
+    fall_predict_horizon_s: float = 0.1
     fall_predict_tilt_deg: float = 40.0
-    fall_predict_min_tilt_deg: float = 15.0
-    joint_limit_margin_rad: float = 0.05  # soft limits: the URDF position limits, this much inside
+    fall_predict_min_tilt_deg: float = 0.0
+    # Soft limits: the URDF position limits moved this far inwards (> 0) or outwards (< 0). Walking in MuJoCo
+    # presses joints up to 0.10 rad into their (soft) URDF stops, hence outwards by default.
+    joint_limit_margin_rad: float = -0.15
     torque_limit_fraction: float = 0.98   # |tau| at this fraction of the URDF effort limit is saturated
-    torque_saturated_ticks: int = 5       # ...for this many consecutive ticks
+    torque_saturated_ticks: int = 25      # ...for this many consecutive ticks (0.5 s at 50 Hz)
     # No new sensor frame for this long. Frames are looked at once a tick, so at 50 Hz 0.04 s trips on the
     # second tick without one: within 3 ticks of a bridge that died.
     sensor_timeout_s: float = 0.04
@@ -55,7 +57,7 @@ class WatchdogConfig:
             "fall_predict_horizon_s": 0 <= self.fall_predict_horizon_s <= 2,
             "fall_predict_tilt_deg": 0 < self.fall_predict_tilt_deg < 90,
             "fall_predict_min_tilt_deg": 0 <= self.fall_predict_min_tilt_deg <= self.fall_predict_tilt_deg,
-            "joint_limit_margin_rad": 0 <= self.joint_limit_margin_rad < 1,
+            "joint_limit_margin_rad": -0.5 <= self.joint_limit_margin_rad <= 0.5,
             "torque_limit_fraction": 0 < self.torque_limit_fraction <= 1,
             "torque_saturated_ticks": self.torque_saturated_ticks >= 1,
             "sensor_timeout_s": self.sensor_timeout_s > 0,

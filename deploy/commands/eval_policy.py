@@ -32,6 +32,8 @@ def parser() -> argparse.ArgumentParser:
     )
     add_config_argument(p)
     p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
+    p.add_argument("--watchdog", choices=("on", "off"), default="off",
+                   help="the watchdog in the trials (default off: the trials measure the policy, falls included)")
     p.add_argument("--estimator", choices=("truth", "ekf"), default="truth",
                    help="state the policy observes (default truth: the policy's own figures, whatever the config says)")
     p.add_argument("--suite", type=_suites, default=SUITES, help="comma-separated: walk,tracking,push (default all)")
@@ -62,7 +64,7 @@ def format_results(r: dict[str, Any]) -> str:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
-    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
+    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator, watchdog=args.watchdog)
     if cfg.policy_path is None:
         raise ConfigError(f"{args.config}: eval-policy needs a policy (--policy, or [daemon] policy in the config)")
     for path in (args.json, args.card):  # refuse now, not after an hour of trials

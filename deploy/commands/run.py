@@ -33,6 +33,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", help="policy contract (.toml beside the exported policy); overrides [daemon] policy")
     p.add_argument("--estimator", choices=("ekf", "truth"),
                    help="overrides [daemon] estimator: ekf (IMU + leg odometry) or truth (the simulator's state)")
+    p.add_argument("--watchdog", choices=("on", "off"),
+                   help="overrides [daemon] watchdog; off only in simulation, for comparison runs that may fall "
+                   "(the e-stop, exceptions and non-finite values still damp); docs/safety.md")
     p.add_argument("--lockstep", action="store_true", help="simulated time, in-process bus and bridge")
     p.add_argument("--duration", type=float, default=20.0, help="seconds on the run's clock (default 20)")
     p.add_argument("--twist", type=_twist, default=(0.0, 0.0, 0.0),
@@ -78,7 +81,7 @@ def format_summary(s: dict) -> str:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
-    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
+    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator, watchdog=args.watchdog)
     summary = run_daemon(cfg, lockstep=args.lockstep, duration_s=args.duration, seed=args.seed, twist=args.twist,
                          mode=args.mode, log_path=args.log)
     if args.summary_json:

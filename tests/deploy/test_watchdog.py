@@ -58,11 +58,13 @@ def test_tilt_trips_at_its_threshold_and_not_just_below():
     limit = math.radians(CFG.tilt_deg)
     assert motion(wd, estimate(limit - 1e-4)) is None
     trip = motion(wd, estimate(limit + EPS))
-    assert trip.rule == "tilt" and trip.threshold == CFG.tilt_deg and trip.value == pytest.approx(CFG.tilt_deg, abs=1e-3)
+    assert trip.rule == "tilt" and trip.threshold == CFG.tilt_deg
+    assert trip.value == pytest.approx(CFG.tilt_deg, abs=1e-3)
 
 
 def test_fall_prediction_uses_tilt_and_its_rate_together():
-    cfg = dataclasses.replace(CFG, fall_predict_tilt_deg=30.0, fall_predict_horizon_s=0.2, ang_rate_rad_s=100.0)
+    cfg = dataclasses.replace(CFG, fall_predict_tilt_deg=30.0, fall_predict_horizon_s=0.2, ang_rate_rad_s=100.0,
+                              fall_predict_min_tilt_deg=12.0)
     wd = Watchdog(cfg, LIMITS, A1_JOINTS, PERIOD)
     tilt = math.radians(max(cfg.fall_predict_min_tilt_deg, 10.0)) + 0.01
     needed = (math.radians(30.0) - tilt) / 0.2   # rad/s of roll that predicts 30 deg in 0.2 s
@@ -95,6 +97,11 @@ def test_soft_joint_limit_trips_at_the_margin_and_names_the_joint():
     q[4], q[7] = 0.0, -0.9
     assert "lower" in motion(wd, estimate(), q=q).detail
     assert motion(wd, estimate(), q=q, joint_limits=False) is None   # during the stand ramp
+    outside = watchdog(joint_limit_margin_rad=-0.15)                  # soft limits past the URDF stops
+    q[7] = -1.1499
+    assert motion(outside, estimate(), q=q) is None
+    q[7] = -1.15
+    assert motion(outside, estimate(), q=q).threshold == pytest.approx(-1.15)
 
 
 def test_torque_trips_after_consecutive_saturated_ticks_only():
@@ -195,7 +202,8 @@ def test_operator_gate_one_console_in_charge():
     assert not gate.accepts("b") and gate.accepts("a")
     assert not gate.request("release", "b", 1.1).accepted
     assert not gate.request("arm_attack", "b", 1.1).accepted
-    d = gate.request("claim", "b", 1.2)
+    assert not gate.request("claim", "b", 1.15).accepted          # a free robot only
+    d = gate.request("take_over", "b", 1.2)
     assert d.accepted and d.rule == "takeover" and "from 'a'" in d.detail and gate.operator == "b"
     assert gate.heartbeat_age(1.3) == pytest.approx(0.1)          # counted from the claim until it beats
     assert gate.request("release", "b", 1.4).accepted and gate.operator == ""

@@ -141,10 +141,12 @@ def test_one_operator_commands_and_anyone_can_stop(cfg):
         kinds = [(e.kind, e.rule) for e in bus.events.take()]
         assert kinds == [("operator", "claim"), ("refused", "operator"), ("refused", "operator")]
 
-        bus.send("operator", OperatorRequest, action="claim", source="b")   # an explicit takeover
+        bus.send("operator", OperatorRequest, action="claim", source="b")      # refused: "a" is in charge
+        bus.send("operator", OperatorRequest, action="take_over", source="b")  # an explicit takeover
         bus.send("heartbeat", Heartbeat, source="b", seq=0)
         s.daemon.run(0.02)
-        [takeover] = bus.events.take()
+        refused, takeover = bus.events.take()
+        assert refused.kind == "refused" and "take_over" in refused.detail
         assert takeover.kind == "operator" and takeover.rule == "takeover" and "from 'a'" in takeover.detail
         bus.send("mode", ModeRequest, mode="damp", source="a")          # the old operator can still stop it
         bus.send("heartbeat", Heartbeat, source="b", seq=1)

@@ -1,0 +1,37 @@
+"""The sim bridge protects itself: no joint command for its timeout and it damps on its own."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bus.messages import JointCommand
+from deploy.config import load_run_config
+from deploy.stack import make_mujoco_bridge
+from tests.deploy.processes import ROOT
+
+
+def test_without_commands_for_its_timeout_the_bridge_damps_and_says_so():
+    cfg = load_run_config(ROOT / "configs" / "a1_sim.toml")
+    robot = cfg.robot
+    bridge = make_mujoco_bridge(cfg, seed=0)
+    bridge.open()
+    bridge.activate()
+    n = len(bridge.joint_names)
+    q0 = np.array([robot.default_joint_angles[j] for j in bridge.joint_names])
+    stiff = JointCommand(t=0.0, tick=7, joint_names=bridge.joint_names, q_des=q0, dq_des=np.zeros(n),
+                         kp=np.full(n, 60.0), kd=np.full(n, 2.0), tau_ff=np.zeros(n))
+    assert bridge.read().bridge_fault == "" and bridge.read().command_tick == -1   # waiting is not a fault
+    bridge.write(stiff)
+    timeout, kd = robot.sim.command_timeout_s, robot.sim.timeout_damping_kd
+    bridge.advance_to(timeout - 0.01)
+    frame = bridge.read()
+    assert frame.command_tick == 7 and frame.bridge_fault == "" and not bridge.timed_out
+    bridge.advance_to(timeout + 0.01)
+    assert bridge.timed_out and "damping on its own" in bridge.read().bridge_fault
+    d, b = bridge.data, bridge.built
+    dq = d.qvel[b.dof_adr].copy()
+    bridge.step()                                    # the torque of this step comes from dq before it
+    assert np.allclose(bridge.read().tau, np.clip(-kd * dq, -b.effort_limit_nm, b.effort_limit_nm))
+    bridge.write(stiff)                              # a command again: following it, no fault
+    assert bridge.read().bridge_fault == "" and not bridge.timed_out
+    bridge.close()
