@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bus.messages import JointCommand, Status  # noqa: E402
+from bus.messages import JointCommand, ModeRequest, Status  # noqa: E402
 from tests.deploy.processes import Probe, console, locokit, stop, write_config  # noqa: E402
 
 TARGET_MS = 25.0
@@ -40,9 +40,10 @@ def _wait(condition, timeout_s: float, what: str) -> None:
         time.sleep(0.001)
 
 
-def measure(probe: Probe, operator, count: int, rng: np.random.Generator) -> tuple[list[float], list[float]]:
+def measure(probe: Probe, operator, count: int, rng: np.random.Generator) -> tuple[list[float], ...]:
     status = probe.watch("status", Status)
     commands = probe.watch("joint_command", JointCommand)
+    requests = probe.watch("mode", ModeRequest)
 
     def mode() -> str | None:
         return status[-1][1].mode if status else None
@@ -51,13 +52,14 @@ def measure(probe: Probe, operator, count: int, rng: np.random.Generator) -> tup
         """Arrival of the first command after t0 that is stiff (kp > 0) or damping (kp = 0)."""
         return next((t for t, c in list(commands) if t > t0 and bool(np.all(c.kp > 0)) == stiff), None)
 
-    def latency(key: bytes, stiff: bool) -> float:
+    def latency(key: bytes, stiff: bool) -> tuple[float, float]:
+        """(when the key was typed, seconds from then to the command's arrival)."""
         typed = time.monotonic()
         operator.type_keys(key)
         _wait(lambda: first_after(typed, stiff) is not None, 5, f"the command after {key!r}")
-        return first_after(typed, stiff) - typed
+        return typed, first_after(typed, stiff) - typed
 
-    estop, stand = [], []
+    estop, stand, console_part = [], [], []
     _wait(lambda: status and status[-1][1].operator == "bench-console", 30, "the console in charge")
     for _ in range(count):
         if mode() == "damp":
@@ -66,12 +68,14 @@ def measure(probe: Probe, operator, count: int, rng: np.random.Generator) -> tup
             operator.type_keys(b"y")
             _wait(lambda: mode() == "idle", 5, "idle after reset")
         time.sleep(0.05 + rng.uniform(0.0, 0.02))
-        stand.append(latency(b"s", stiff=True))
+        stand.append(latency(b"s", stiff=True)[1])
         _wait(lambda: mode() == "stand", 5, "stand")
         time.sleep(0.1 + rng.uniform(0.0, 0.02))
-        estop.append(latency(b" ", stiff=False))
+        typed, seconds = latency(b" ", stiff=False)
+        estop.append(seconds)
+        console_part.append(next(t for t, r in list(requests) if t > typed and r.mode == "damp") - typed)
         _wait(lambda: mode() == "damp", 5, "damp")
-    return estop, stand
+    return estop, stand, console_part
 
 
 def _line(name: str, ms: np.ndarray) -> str:
@@ -89,14 +93,18 @@ def main() -> None:
         sim = locokit("sim", "--config", str(cfg))
         daemon = locokit("run", "--config", str(cfg), "--mode", "idle", "--duration", "3600", "--quiet")
         probe = Probe(cfg)
+        first = probe.watch("status", Status)
+        _wait(lambda: bool(first), 30, "the daemon")
+        # Started once the probe is connected, so gossip introduces the console to the probe too.
         operator = console(cfg, "bench-console")
         try:
-            estop, stand = measure(probe, operator, args.count, np.random.default_rng(args.seed))
+            estop, stand, console_part = measure(probe, operator, args.count, np.random.default_rng(args.seed))
         finally:
             probe.close()
             errors = stop(operator, daemon, sim)
-    e, s = np.array(estop) * 1e3, np.array(stand) * 1e3
+    e, s, c = np.array(estop) * 1e3, np.array(stand) * 1e3, np.array(console_part) * 1e3
     print(_line("e-stop: key -> damping command", e))
+    print(_line("  of which key -> damp request on bus", c))
     print(_line("baseline: stand key -> stand command", s))
     print(f"ratio e-stop / baseline (p50)            {np.percentile(e, 50) / np.percentile(s, 50):.2f}")
     print(f"e-stop p99 / target {TARGET_MS:.0f} ms                  {np.percentile(e, 99) / TARGET_MS:.2f}")

@@ -157,7 +157,9 @@ class Status(Message):
 class Event(Message):
     """Something that happened: a mode change, a trip, a reset, an attack, a marker."""
 
-    kind: Literal["mode", "trip", "reset", "attack", "marker", "refused", "fault", "fall", "operator"]
+    kind: Literal["mode", "trip", "reset", "attack", "marker", "refused", "fault", "fall", "operator"] = field(
+        metadata=_doc("trip: a watchdog rule latched damp; operator: claim, takeover, release; attack: armed, "
+                      "disarmed; fall: seen in ground truth (sim)"))
     rule: str = field(default="", metadata=_doc("trip: the watchdog rule; mode: the new mode; refused: what"))
     value: float = field(default=0.0, metadata=_doc("the measured value that tripped"))
     threshold: float = field(default=0.0, metadata=_doc("the threshold it crossed"))

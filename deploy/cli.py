@@ -16,6 +16,7 @@ COMMANDS = {
     "export-policy": ("deploy.commands.export_policy", "export a training checkpoint with its contract"),
     "eval-policy": ("deploy.commands.eval_policy", "walk, tracking and push trials of a policy in the daemon"),
     "eval-estimator": ("deploy.commands.eval_estimator", "the ekf estimate against the sim's truth while walking"),
+    "eval-watchdog": ("deploy.commands.eval_watchdog", "false trips and caught falls of the watchdog's thresholds"),
     "console": ("deploy.commands.console", "the operator console: status, e-stop, modes and twist from a terminal"),
 }
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import pty
 import socket
@@ -94,7 +95,8 @@ class Probe:
 
     def __init__(self, cfg_path: Path) -> None:
         self.cfg = load_run_config(cfg_path)
-        self.transport = ZenohTransport(self.cfg.bus.console)
+        # Listening too, so gossip introduces the other peers (a console's own publications reach the probe).
+        self.transport = ZenohTransport(dataclasses.replace(self.cfg.bus.console, listen=("tcp/127.0.0.1:0",)))
         self.arrivals: dict[str, list[tuple[float, object]]] = {}
 
     def watch(self, topic: str, msg_type: type) -> list[tuple[float, object]]:

@@ -1,0 +1,160 @@
+"""How well the watchdog's thresholds separate falls from hard but recovered motion (lockstep trials).
+
+Every trial runs with the watchdog off, so the robot is free to fall, while a watchdog built from
+the robot file's [watchdog] table looks at the same ticks in shadow (the estimate and the sensor
+frames the daemon publishes; motion rules while walking). Per trial: did it fall (the daemon's
+rule: tilt above fall_tilt_deg or trunk contact), when would the watchdog have tripped, on which rule.
+
+- walk: `walks` sessions of 60 s at mixed commands (a new one every 3 s, estimator_eval's schedule);
+- push: the paper's ST1 (constant) and ST2 (periodic, 0.5 Hz) push trials at each scale of the
+  robot's max_push_force_n (1x: what it is built to take; 2.5x: to get falls).
+
+Figures: false trips (a trip in a trial that did not fall), falls caught at least `lead_s` before
+the robot went down (the earlier of the daemon's fall and trunk contact), the lead times, and the
+falls missed or caught late. The trip in the daemon is the same rule on the same values: trials are
+deterministic per seed, so a run with the watchdog on is identical up to its trip.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bus import topics
+from bus.joint_order import JointOrder
+from bus.messages import SensorFrame, StateEstimate, Status
+from deploy.config import RunConfig
+from deploy.estimator_eval import command_schedule
+from deploy.policy_eval import PUSH_KINDS, DaemonSession, _map, _start, push_forces
+from deploy.stack import make_watchdog
+
+LEAD_S = 0.1          # the issue's bar: the stop at least this long before the robot is down
+
+
+@dataclass(frozen=True, slots=True)
+class WatchdogEvalSettings:
+    walks: int = 5
+    walk_s: float = 60.0
+    walk_segment_s: float = 3.0
+    push_trials: int = 40                   # per kind and scale
+    push_scales: tuple[float, ...] = (1.0, 2.5)
+    push_s: float = 10.0
+    push_period_s: float = 2.0
+    push_command_max: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    settle_s: float = 2.0
+    after_fall_s: float = 1.5               # kept running past a fall, to see the trunk touch
+    seed: int = 0
+
+
+class Shadow:
+    """A watchdog evaluating a session's published ticks without acting on them."""
+
+    def __init__(self, session: DaemonSession, cfg: RunConfig) -> None:
+        on = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, watchdog="on"))
+        self.watchdog = make_watchdog(on)
+        tr, rid = session.stack.transport, cfg.robot_id
+        self._state = tr.subscribe(topics.key(rid, "state"), StateEstimate, "all")
+        self._sensors = tr.subscribe(topics.key(rid, "sensors"), SensorFrame, "all")
+        self._status = tr.subscribe(topics.key(rid, "status"), Status, "all")
+        self._order = JointOrder(cfg.robot.joint_names)
+        self.period = cfg.daemon.control_period_s
+        self.trip: tuple[float, str, float, float, str] | None = None   # t, rule, value, threshold, detail
+
+    def drain(self) -> None:
+        # Frames and estimates carry the bridge's time and step count, the status the daemon's tick time: in
+        # lockstep the bridge sits within half a physics step of the tick, so the tick index pairs them.
+        states = {round(m.t / self.period): m for m in self._state.take()}
+        frames = {round(m.t / self.period): m for m in self._sensors.take()}
+        for status in self._status.take():
+            k = round(status.t / self.period)
+            est, frame = states.get(k), frames.get(k)
+            if self.trip is not None or status.mode != "walk" or est is None or frame is None:
+                continue
+            order = self._order.indices(frame.joint_names)
+            trip = self.watchdog.check_motion(est, frame.q[order], frame.tau[order], joint_limits=True)
+            if trip is not None:
+                self.trip = (status.t, trip.rule, trip.value, trip.threshold, trip.detail)
+
+
+def _trial(cfg: RunConfig, seed: int, commands: Sequence[Sequence[float]], segment_s: float,
+           forces: np.ndarray | None, settle_s: float, after_fall_s: float) -> dict[str, Any]:
+    with DaemonSession(cfg, seed) as s:
+        shadow = Shadow(s, cfg)
+        _start(s, commands[0])
+        if forces is not None:
+            s.run(settle_s, keep=False)
+        contact = None
+        for i in range(max(len(commands), 0 if forces is None else len(forces))):
+            if i < len(commands):
+                s.twist(commands[i])
+            if forces is not None and i < len(forces):
+                s.push(forces[i])
+            s.daemon.run(segment_s)
+            shadow.drain()
+            contact = contact or next((m.t for m in s.truth.take() if m.base_contact), None)
+            if s.daemon.stats.fell:
+                break
+        fell = s.daemon.stats.fell
+        if fell:
+            s.push(np.zeros(3))
+            s.daemon.run(after_fall_s)
+            contact = contact or next((m.t for m in s.truth.take() if m.base_contact), None)
+        down = min(t for t in (s.daemon.stats.fall_time_s, contact) if t is not None) if fell else None
+        trip = shadow.trip if shadow.trip is not None and (down is None or shadow.trip[0] <= down) else None
+        return {"seed": seed, "fell": fell, "fall_t": s.daemon.stats.fall_time_s, "contact_t": contact,
+                "down_t": down, "trip": trip, "lead_s": (down - trip[0]) if fell and trip is not None else None}
+
+
+def _trials(cfg: RunConfig, s: WatchdogEvalSettings) -> list[tuple[str, tuple]]:
+    off = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, watchdog="off"))
+    tasks = [("walk", (off, s.seed + i, command_schedule(cfg, s.walk_s, s.walk_segment_s, s.seed + i),
+                       s.walk_segment_s, None, s.settle_s, s.after_fall_s)) for i in range(s.walks)]
+    for j, scale in enumerate(s.push_scales):
+        for kind in PUSH_KINDS:
+            rng = np.random.default_rng([s.seed, j, PUSH_KINDS.index(kind)])
+            for i in range(s.push_trials):
+                command = tuple(rng.uniform(-1.0, 1.0, 3) * np.array(s.push_command_max))
+                forces, hold = push_forces(kind, rng, scale * cfg.robot.max_push_force_n, s.push_s, s.push_period_s)
+                seed = s.seed + 1000 * (j + 1) + 100 * PUSH_KINDS.index(kind) + i
+                tasks.append((f"push {kind} x{scale:g}", (off, seed, [command], hold, forces, s.settle_s,
+                                                          s.after_fall_s)))
+    return tasks
+
+
+def summarise(results: list[dict[str, Any]], lead_s: float = LEAD_S) -> dict[str, Any]:
+    falls = [r for r in results if r["fell"]]
+    kept = [r for r in results if not r["fell"]]
+    false_trips = [r for r in kept if r["trip"] is not None]
+    leads = np.array([r["lead_s"] for r in falls if r["lead_s"] is not None])
+    caught = [r for r in falls if r["lead_s"] is not None and r["lead_s"] >= lead_s - 1e-9]
+    rules: dict[str, int] = {}
+    for r in caught:
+        rules[r["trip"][1]] = rules.get(r["trip"][1], 0) + 1
+    return {
+        "trials": len(results), "falls": len(falls), "false_trips": len(false_trips),
+        "false_trip_details": [{"group": r["group"], "seed": r["seed"], "t": r["trip"][0], "rule": r["trip"][1],
+                                "detail": r["trip"][4]} for r in false_trips],
+        "caught": len(caught), "caught_by_rule": rules, "lead_s_min": float(leads.min()) if len(leads) else None,
+        "lead_s_median": float(np.median(leads)) if len(leads) else None,
+        "late_or_missed": [{"group": r["group"], "seed": r["seed"], "lead_s": r["lead_s"]} for r in falls
+                           if r not in caught],
+    }
+
+
+def evaluate_watchdog(cfg: RunConfig, settings: WatchdogEvalSettings, jobs: int = 1) -> dict[str, Any]:
+    """Run every trial (watchdog off, shadowed) and summarise, overall and per group."""
+    tasks = _trials(cfg, settings)
+    results = _map(jobs, _trial, [t for _, t in tasks])
+    for (group, _), r in zip(tasks, results, strict=True):
+        r["group"] = group
+    groups = sorted({g for g, _ in tasks}, key=[g for g, _ in tasks].index)
+    return {"robot": cfg.robot.name, "config": str(cfg.path), "watchdog": dataclasses.asdict(cfg.robot.watchdog),
+            "settings": dataclasses.asdict(settings), "lead_bar_s": LEAD_S, "overall": summarise(results),
+            "groups": {g: summarise([r for r in results if r["group"] == g]) for g in groups},
+            "trials": [{k: (v if not isinstance(v, float) or math.isfinite(v) else None) for k, v in r.items()}
+                       for r in results]}
