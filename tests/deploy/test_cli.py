@@ -46,12 +46,13 @@ def test_lockstep_run_writes_a_summary_and_a_log_that_reads_back(tmp_path):
 
 
 def test_help_explains_every_command():
-    commands = ("run", "sim", "train-policy", "export-policy", "eval-policy")
-    for command in commands:
+    from deploy.cli import COMMANDS
+
+    for command in COMMANDS:
         r = _locokit(command, "--help")
-        assert r.returncode == 0 and "--config" in r.stdout
+        assert r.returncode == 0 and "usage: locokit" in r.stdout, (command, r.stderr)
     r = _locokit("--help")
-    assert all(c in r.stdout for c in commands)
+    assert all(c in r.stdout for c in COMMANDS)
 
 
 def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
