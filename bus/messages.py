@@ -20,6 +20,7 @@ PerJoint = Annotated[np.ndarray, Shape("joint_names")]
 PerFootBool = Annotated[np.ndarray, Shape("foot_names", dtype=np.bool_)]
 PerFoot = Annotated[np.ndarray, Shape("foot_names")]
 PerFootVec3 = Annotated[np.ndarray, Shape(4, 3)]
+AnyLength = Annotated[np.ndarray, Shape("*")]   # a dimension that names no sibling field is free
 
 Mode = Literal["idle", "stand", "walk", "damp"]
 
@@ -151,6 +152,19 @@ class Status(Message):
     trip_rule: str = field(default="", metadata=_doc("the rule that latched damp, if any"))
     operator: str = field(default="", metadata=_doc("the console in charge ('' none: any sender commands)"))
     watchdog: bool = field(default=True, metadata=_doc("the watchdog's rules are on (off: sim comparison runs)"))
+
+
+@dataclass(frozen=True, slots=True)
+class TickRecord(Message):
+    """What the daemon computed in one tick, beside what it published (logged runs only)."""
+
+    mode: Mode = field(metadata=_doc("the mode the tick ran in"))
+    command: Vec3 = field(metadata=_doc("the twist the policy was given (after its command ranges), vx vy wz"))
+    observation: AnyLength = field(metadata=_doc("the policy's input, as its contract orders it ([] outside walk)"))
+    action: AnyLength = field(metadata=_doc("the policy's output after the contract's clip ([] outside walk)"))
+    watchdog: bool = field(metadata=_doc("the watchdog's rules are on"))
+    trip_rule: str = field(metadata=_doc("the rule that latched damp, if any"))
+    compute_ms: float = field(metadata=_doc("the previous tick's compute time, ms"))
 
 
 @dataclass(frozen=True, slots=True)

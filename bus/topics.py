@@ -15,6 +15,7 @@ from bus.messages import (
     SensorFrame,
     StateEstimate,
     Status,
+    TickRecord,
     TwistCommand,
 )
 
@@ -29,6 +30,7 @@ TOPICS: dict[str, type] = {
     "heartbeat": Heartbeat,
     "operator": OperatorRequest,
     "status": Status,
+    "tick": TickRecord,
     "events": Event,
     "attack": AttackFrame,
     "attack/applied": AttackFrame,

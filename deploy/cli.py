@@ -18,6 +18,8 @@ COMMANDS = {
     "eval-estimator": ("deploy.commands.eval_estimator", "the ekf estimate against the sim's truth while walking"),
     "eval-watchdog": ("deploy.commands.eval_watchdog", "false trips and caught falls of the watchdog's thresholds"),
     "console": ("deploy.commands.console", "the operator console: status, e-stop, modes and twist from a terminal"),
+    "compare": ("deploy.commands.compare", "compare two logged runs: align, metrics, plots, an HTML report"),
+    "log": ("deploy.commands.log", "log info (topics, events) and log recover (a cut MCAP made valid)"),
 }
 
 

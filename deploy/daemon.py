@@ -29,6 +29,7 @@ from bus.messages import (
     Perturbation,
     SensorFrame,
     Status,
+    TickRecord,
     TwistCommand,
 )
 from deploy.clock import Clock
@@ -62,6 +63,7 @@ class Stack:
     closers: list = field(default_factory=list)
     monitor: Any = None           # where state, status, events go (deploy.rt_publisher): inline or threaded
     watchdog: Watchdog | None = None  # None: --watchdog off (sim comparison runs only)
+    record_ticks: bool = False    # publish a TickRecord every tick (a logged run)
 
     def close(self) -> None:
         for close in reversed(self.closers):
@@ -99,6 +101,8 @@ class Daemon:
         self._startup_walk = target_mode == "walk"  # once: stand, then walk when the ramp is done
         self._last_frame: SensorFrame | None = None
         self._last_estimate = None
+        self._empty = np.zeros(0)
+        self._tick_io = (np.zeros(3), self._empty, self._empty)   # command, observation, action of this tick
         self._next_deadline: float | None = None
         self._frame_order = JointOrder(self.joint_names)
         self._key = {name: topics.key(cfg.robot_id, name) for name in topics.TOPICS}
@@ -183,6 +187,7 @@ class Daemon:
         estimate = None
         command: JointCommand | None = None
         wd = self.watchdog
+        self._tick_io = (np.zeros(3), self._empty, self._empty)
         try:
             frame = self._read(t)
             if frame is not None:
@@ -329,11 +334,13 @@ class Daemon:
             trip = Watchdog.check_values("observation", obs)
             if trip is None:
                 action = self.policy.act(obs)
+                self._tick_io = (command, obs.copy(), action)
                 trip = Watchdog.check_values("policy action", action)
             if trip is not None:
                 self._check(trip, t)
                 return self._damping(t, q)
             clipped = np.clip(action, -self.policy.contract.action_clip, self.policy.contract.action_clip)
+            self._tick_io = (command, self._tick_io[1], clipped)
             self.obs.record_action(clipped)
             return self._joint_command(t, self.obs.joint_targets(clipped), zeros, self.policy_kp, self.policy_kd)
         return self._damping(t, q)  # idle and damp both damp (only damp is latched)
@@ -416,6 +423,11 @@ class Daemon:
             attack_armed=self.attack_armed, trip_rule=self.trip_rule, operator=self.gate.operator,
             watchdog=self.watchdog is not None,
         ))
+        if self.stack.record_ticks:
+            cmd, obs, action = self._tick_io
+            tr.publish(key["tick"], TickRecord(
+                t=t, tick=self.tick_count, mode=self.mode, command=cmd, observation=obs, action=action,
+                watchdog=self.watchdog is not None, trip_rule=self.trip_rule, compute_ms=timing["compute_ms"]))
         if truth is not None:
             settled = self.mode == "stand" and t - self._stand_t0 >= self.robot.stand.ramp_s + SETTLE_S
             fell = self.stats.record_truth(truth, self.mode, settled, self.robot.fall_tilt_rad)

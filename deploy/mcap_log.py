@@ -1,14 +1,34 @@
-"""Records every bus message under `locokit/<robot_id>/` to MCAP (json + jsonschema, zstd).
+"""Records every bus message under `locokit/<robot_id>/` to MCAP (json + jsonschema, zstd chunks).
 
-The logging issue extends this into the full per-tick logger; this is the `--log` of a run.
+`McapFile` writes the file: one channel per bus key, plus what Foxglove's 3D panel needs,
+`foxglove.FrameTransforms` (world -> base, from each estimate) and `foxglove.JointStates` (from
+each sensor frame) under `locokit/<robot_id>/foxglove/...`. Crash safety: the chunk in progress
+is written out at least every `flush_interval_s` of wall time and of log time, so a killed
+writer loses at most that much (`locokit log recover` makes the cut file valid again).
+
+`McapRecorder` is the daemon's logger. Its tap only stamps each payload and hands the tick's
+batch, in one pipe write, to a writer process (`python -m deploy.mcap_log`) that owns the
+`McapFile`, so the MCAP records, the Foxglove conversions and the compression run on another
+core. Measured on the lockstep A1 walk: writing in the tap cost 137 µs per tick, and a writer
+thread was slower still (it contends with the tick for the GIL). If the daemon is killed, the
+writer still finishes the file with everything it was sent.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import json
+import logging
+import os
+import struct
+import subprocess
+import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import orjson
 from mcap.writer import CompressionType, Writer
@@ -16,57 +36,258 @@ from mcap.writer import CompressionType, Writer
 from bus import codec, topics
 from bus.errors import ConfigError
 
+log = logging.getLogger("locokit.log")
+FLUSH_INTERVAL_S = 0.5
+CHUNK_BYTES = 256 * 1024
+# Pipe frames: kind, key length, log time (ns), payload length; then the key and the payload.
+_FRAME = struct.Struct("<BHqI")
+_MESSAGE, _METADATA = 0, 1
+PIPE_BYTES = 1 << 20        # the pipe's size (Linux F_SETPIPE_SZ; the default max): ~125 lockstep ticks
+WRITER_POLL_S = 0.01
+F_SETPIPE_SZ = 1031
 
-class McapRecorder:
-    """Taps a transport and writes each payload on a channel named by its bus key."""
+# Foxglove's own schemas, as its docs define them (docs.foxglove.dev/docs/sdk/schemas), recognised by name.
+_TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
+_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
+_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
+FOXGLOVE_SCHEMAS = {
+    "foxglove.FrameTransforms": {
+        "title": "foxglove.FrameTransforms", "type": "object",
+        "properties": {"transforms": {"type": "array", "items": {
+            "type": "object", "properties": {
+                "timestamp": _TIME, "parent_frame_id": {"type": "string"}, "child_frame_id": {"type": "string"},
+                "translation": _VEC3, "rotation": _QUAT}}}},
+    },
+    "foxglove.JointStates": {
+        "title": "foxglove.JointStates", "type": "object",
+        "properties": {"timestamp": _TIME, "joints": {"type": "array", "items": {
+            "type": "object", "properties": {
+                "name": {"type": "string"}, "position": {"type": "number"}, "velocity": {"type": "number"},
+                "effort": {"type": "number"}}}}},
+    },
+}
 
-    def __init__(self, path: Path | str, *, transport, robot_id: str, now: Callable[[], float],
-                 metadata: dict[str, Any]) -> None:
+
+def _stamp(t: float) -> dict[str, int]:
+    ns = round(t * 1e9)
+    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+
+
+class McapFile:
+    """One MCAP log being written; `add(key, log_time_ns, payload)` per bus message. Not thread-safe."""
+
+    def __init__(self, path: Path | str, *, robot_id: str, metadata: dict[str, Any], base_frame: str = "base",
+                 flush_interval_s: float = FLUSH_INTERVAL_S) -> None:
         self.path = Path(path)
-        self._fh = self.path.open("wb")
-        self._writer = Writer(self._fh, chunk_size=256 * 1024, compression=CompressionType.ZSTD)
+        try:
+            self._fh = self.path.open("wb")
+        except OSError as exc:
+            raise ConfigError(f"log {self.path}: cannot write the file ({exc.strerror})") from None
+        self._writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
         self._writer.start(profile="", library="locokit")
         self._writer.add_metadata("locokit", {k: orjson.dumps(v).decode() for k, v in metadata.items()})
+        self._writer.flush()  # the header and metadata are on disk before the first message
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
-        self._lock = threading.Lock()
-        self._now = now
-        self._closed = False
+        self._base_frame = base_frame
+        self._keys = {name: topics.key(robot_id, name) for name in ("state", "sensors")}
+        self._fox = {name: f"{topics.PREFIX}/{robot_id}/foxglove/{name}" for name in ("tf", "joint_states")}
+        self._flush_interval_s = flush_interval_s
+        self._flushed_wall = time.monotonic()
+        self._flushed_log: int | None = None
         self.messages = 0
-        transport.tap(f"{topics.PREFIX}/{robot_id}", self._record)
+        self.flushes = 0
+        self._closed = False
 
-    def _channel(self, key: str) -> int:
-        try:
-            msg_type = topics.message_type(key)
-        except ConfigError:  # a key outside the contract is still recorded, without a schema
-            schema_id = 0
+    def add(self, key: str, log_time_ns: int, payload: bytes) -> None:
+        self._write(key, log_time_ns, payload)
+        if key == self._keys["state"]:
+            self._foxglove_tf(log_time_ns, payload)
+        elif key == self._keys["sensors"]:
+            self._foxglove_joints(log_time_ns, payload)
+        wall = time.monotonic()
+        if self._flushed_log is None:
+            self._flushed_log = log_time_ns
+        if (wall - self._flushed_wall >= self._flush_interval_s
+                or (log_time_ns - self._flushed_log) * 1e-9 >= self._flush_interval_s):
+            self.flush()
+            self._flushed_log = log_time_ns
+
+    def flush(self) -> None:
+        self._writer.flush()
+        self._flushed_wall = time.monotonic()
+        self.flushes += 1
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.finish()
+            self._fh.close()
+
+    def _channel(self, key: str, schema_name: str | None) -> int:
+        if schema_name is not None:
+            schema_id = self._writer.register_schema(name=schema_name, encoding="jsonschema",
+                                                     data=json.dumps(FOXGLOVE_SCHEMAS[schema_name]).encode())
         else:
-            schema_id = self._writer.register_schema(
-                name=f"locokit.{msg_type.__name__}", encoding=codec.SCHEMA_ENCODING,
-                data=codec.schema_bytes(msg_type),
-            )
+            try:
+                msg_type = topics.message_type(key)
+            except ConfigError:  # a key outside the contract is still recorded, without a schema
+                schema_id = 0
+            else:
+                schema_id = self._writer.register_schema(
+                    name=f"locokit.{msg_type.__name__}", encoding=codec.SCHEMA_ENCODING,
+                    data=codec.schema_bytes(msg_type))
         channel = self._writer.register_channel(topic=key, message_encoding=codec.ENCODING, schema_id=schema_id)
         self._channels[key] = channel
         self._seq[key] = 0
         return channel
 
+    def _write(self, key: str, stamp: int, payload: bytes, schema_name: str | None = None) -> None:
+        channel = self._channels.get(key)
+        if channel is None:
+            channel = self._channel(key, schema_name)
+        self._seq[key] += 1
+        self._writer.add_message(channel_id=channel, log_time=stamp, publish_time=stamp, data=payload,
+                                 sequence=self._seq[key])
+        self.messages += 1
+
+    def _foxglove_tf(self, stamp: int, payload: bytes) -> None:
+        m = orjson.loads(payload)
+        (x, y, z), (qw, qx, qy, qz) = m["base_pos"], m["base_quat"]
+        tf = {"transforms": [{
+            "timestamp": _stamp(m["t"]), "parent_frame_id": "world", "child_frame_id": self._base_frame,
+            "translation": {"x": x, "y": y, "z": z}, "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}}]}
+        self._write(self._fox["tf"], stamp, orjson.dumps(tf), "foxglove.FrameTransforms")
+
+    def _foxglove_joints(self, stamp: int, payload: bytes) -> None:
+        m = orjson.loads(payload)
+        joints = [{"name": n, "position": q, "velocity": v, "effort": e}
+                  for n, q, v, e in zip(m["joint_names"], m["q"], m["dq"], m["tau"], strict=True)]
+        self._write(self._fox["joint_states"], stamp, orjson.dumps({"timestamp": _stamp(m["t"]), "joints": joints}),
+                    "foxglove.JointStates")
+
+
+class McapRecorder:
+    """The daemon's logger: taps a transport and feeds a writer process through a pipe."""
+
+    def __init__(self, path: Path | str, *, transport, robot_id: str, now: Callable[[], float],
+                 metadata: dict[str, Any], base_frame: str = "base") -> None:
+        self.path = Path(path)
+        if not self.path.parent.is_dir():
+            raise ConfigError(f"--log {self.path}: no such directory {self.path.parent}")
+        config = orjson.dumps({"path": str(self.path), "robot_id": robot_id, "base_frame": base_frame})
+        self._proc = subprocess.Popen([sys.executable, "-m", "deploy.mcap_log", config.decode()],
+                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        self._pipe: BinaryIO = self._proc.stdin  # type: ignore[assignment]
+        with contextlib.suppress(OSError):  # not Linux, or above pipe-max-size: the default 64 KiB pipe
+            fcntl.fcntl(self._pipe.fileno(), F_SETPIPE_SZ, PIPE_BYTES)
+        self._now = now
+        self._lock = threading.Lock()
+        self._batch: list[bytes] = []
+        self._closed = False
+        self._end_key = topics.key(robot_id, "tick").encode()
+        self.messages = 0
+        self.record_s = 0.0       # time spent in the tap, for the logging benchmark
+        self._send(_METADATA, b"", 0, orjson.dumps(metadata))
+        # Wait until the writer has the file open: a run must not start while its log cannot be written,
+        # and the first ticks must not wait on a writer still importing.
+        if self._proc.stdout.readline().strip() != b"ready":  # type: ignore[union-attr]
+            raise ConfigError(f"--log {self.path}: the log writer did not start: {self._writer_error()}")
+        transport.tap(f"{topics.PREFIX}/{robot_id}", self._record)
+
     def _record(self, key: str, payload: bytes) -> None:
+        t0 = time.perf_counter()
+        k = key.encode()
         stamp = int(self._now() * 1e9)
         with self._lock:
             if self._closed:
                 return
-            channel = self._channels.get(key)
-            if channel is None:
-                channel = self._channel(key)
-            self._seq[key] += 1
-            self._writer.add_message(channel_id=channel, log_time=stamp, publish_time=stamp, data=payload,
-                                     sequence=self._seq[key])
+            self._batch += (_FRAME.pack(_MESSAGE, len(k), stamp, len(payload)), k, payload)
             self.messages += 1
+            # The TickRecord is the tick's last message: one write per tick (the rest waits at most a tick).
+            if k == self._end_key or len(self._batch) > 300:
+                self._write_batch()
+        self.record_s += time.perf_counter() - t0
+
+    def _send(self, kind: int, key: bytes, stamp: int, payload: bytes) -> None:
+        with self._lock:
+            self._batch += (_FRAME.pack(kind, len(key), stamp, len(payload)), key, payload)
+            self._write_batch()
+
+    def _write_batch(self) -> None:
+        data, self._batch = b"".join(self._batch), []
+        try:
+            self._pipe.write(data)
+            self._pipe.flush()
+        except (BrokenPipeError, ValueError):
+            if not self._closed:
+                self._closed = True
+                log.error("the log writer for %s stopped: %s", self.path, self._writer_error())
+
+    def _writer_error(self) -> str:
+        self._proc.stdin = None
+        try:
+            _, err = self._proc.communicate(timeout=5)
+        except subprocess.TimeoutExpired:
+            return "no answer"
+        return err.decode(errors="replace").strip()[-2000:] or f"exit status {self._proc.returncode}"
 
     def close(self) -> None:
+        """Send what is left, let the writer finish the file, and wait for it; safe to call twice."""
         with self._lock:
             if self._closed:
                 return
+            if self._batch:
+                self._write_batch()
             self._closed = True
-            self._writer.finish()
-            self._fh.close()
+        with contextlib.suppress(BrokenPipeError):
+            self._pipe.close()
+        self._proc.stdin = None  # closed above: communicate() must not flush it
+        _, err = self._proc.communicate(timeout=120)
+        if self._proc.returncode != 0:
+            raise ConfigError(f"--log {self.path}: the log writer failed: {err.decode(errors='replace')[-2000:]}")
+
+
+def _frames(buffer: bytearray):
+    """Complete frames at the front of `buffer` as (kind, key, log_time_ns, payload); consumes them."""
+    pos = 0
+    while len(buffer) - pos >= _FRAME.size:
+        kind, key_len, stamp, size = _FRAME.unpack_from(buffer, pos)
+        end = pos + _FRAME.size + key_len + size
+        if end > len(buffer):
+            break
+        start = pos + _FRAME.size
+        yield kind, bytes(buffer[start:start + key_len]), stamp, bytes(buffer[start + key_len:end])
+        pos = end
+    del buffer[:pos]
+
+
+def writer_main(config_json: str, fd: int) -> int:
+    """The writer process: frames from pipe `fd` into an McapFile until the pipe closes.
+
+    It reads every WRITER_POLL_S what has piled up rather than waking for every tick's write: a
+    reader blocked on the pipe is woken, and run, by each write, which cost the daemon ~50 µs a tick.
+    """
+    config = orjson.loads(config_json)
+    buffer, out = bytearray(), None
+    try:
+        while chunk := os.read(fd, PIPE_BYTES):
+            buffer += chunk
+            for kind, key, stamp, payload in _frames(buffer):
+                if kind == _METADATA:
+                    out = McapFile(config["path"], robot_id=config["robot_id"], metadata=orjson.loads(payload),
+                                   base_frame=config["base_frame"])
+                    sys.stdout.write("ready\n")
+                    sys.stdout.flush()
+                elif out is not None:
+                    out.add(key.decode(), stamp, payload)
+            time.sleep(WRITER_POLL_S)
+    finally:  # end of the pipe (the daemon closed it, or died): what came whole is in the file
+        if out is not None:
+            out.close()
+    return 0 if out is not None else 1
+
+
+if __name__ == "__main__":
+    os.nice(5)  # behind the daemon's tick, never ahead of it
+    sys.exit(writer_main(sys.argv[1], sys.stdin.fileno()))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import hashlib
+import importlib.metadata
 import logging
 import os
 from pathlib import Path
@@ -21,6 +22,20 @@ def _file_hash(path: Path | None) -> str:
     if path is None:
         return ""
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def log_metadata(cfg: RunConfig, *, seed: int, lockstep: bool, mode: str,
+                 twist: tuple[float, float, float], **extra: Any) -> dict[str, Any]:
+    """The log's "locokit" metadata record: what made the run, enough to re-run it (`locokit replay`)."""
+    try:
+        version = importlib.metadata.version("locokit")
+    except importlib.metadata.PackageNotFoundError:
+        version = "unknown"
+    return {"config": cfg.resolved(), "config_path": str(cfg.path), "robot": cfg.robot.name, "robot_id": cfg.robot_id,
+            "bridge": cfg.bridge.kind, "estimator": cfg.daemon.estimator, "watchdog": cfg.daemon.watchdog,
+            "policy": str(cfg.policy_path or ""), "policy_sha256": _file_hash(cfg.policy_path),
+            "locokit_version": version, "seed": seed, "lockstep": lockstep, "mode": mode, "twist": list(twist),
+            **extra}
 
 
 def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int = 0,
@@ -42,10 +57,10 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
     try:
         daemon = Daemon(cfg, stack, target_mode=target, twist=twist)
         if log_path is not None:
+            stack.record_ticks = True
             recorder = McapRecorder(log_path, transport=stack.transport, robot_id=cfg.robot_id, now=stack.clock.now,
-                                    metadata={"config": cfg.resolved(), "seed": seed, "lockstep": lockstep,
-                                              "policy_sha256": _file_hash(cfg.policy_path), "mode": target,
-                                              "twist": list(twist)})
+                                    metadata=log_metadata(cfg, seed=seed, lockstep=lockstep, mode=target, twist=twist),
+                                    base_frame=cfg.robot.model.base_link)
         # Start-up leaves ~10^5 objects (torch, MuJoCo, numpy) that every collection would scan again:
         # freezing them keeps the collector's pauses in the loop to the loop's own young objects.
         gc.collect()
@@ -59,6 +74,7 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
         config=str(cfg.path), robot=cfg.robot.name, lockstep=lockstep, seed=seed, target_mode=target,
         twist=list(twist), policy=str(cfg.policy_path or ""), final_mode=daemon.mode,
         log=str(log_path) if log_path else None, log_messages=recorder.messages if recorder else 0,
+        log_write_s=recorder.record_s if recorder else 0.0,
         realtime_scheduling=realtime,
     )
     return summary

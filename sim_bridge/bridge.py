@@ -171,7 +171,8 @@ class MujocoBridge:
             order = self._order.indices(cmd.joint_names)
         except ValueError as exc:
             raise BridgeError(f"joint command: {exc}") from None
-        fields = np.stack([cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff])[:, order]
+        # C order: each row is then a contiguous array, which the encoder takes as it is
+        fields = np.ascontiguousarray(np.stack([cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff])[:, order])
         if not np.all(np.isfinite(fields)):
             raise BridgeError("joint command: non-finite value; the bridge keeps damping")
         fields[2:4] = np.maximum(fields[2:4], 0.0)  # negative gains would push the robot away

@@ -26,21 +26,25 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def write_config(tmp_path: Path, name: str = "a1_sim.toml") -> Path:
-    """configs/<name> with absolute paths and a free daemon port (the sim and console connect to it)."""
+def write_config(tmp_path: Path, name: str = "a1_sim.toml", *, inline: bool = False) -> Path:
+    """configs/<name> with absolute paths and a free daemon port (the sim and console connect to it);
+    `inline`: the bridge runs inside the daemon (one process)."""
     text = (ROOT / "configs" / name).read_text()
     text = text.replace('robot = "robots/', f'robot = "{ROOT / "configs" / "robots"}/')
     text = text.replace('policy = "policies/', f'policy = "{ROOT / "configs" / "policies"}/')
     port = free_port()
     path = tmp_path / f"rt_{name}"
-    path.write_text(text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
-                    .replace("tcp/127.0.0.1:7457", f"tcp/127.0.0.1:{port}"))
+    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}").replace("tcp/127.0.0.1:7457",
+                                                                             f"tcp/127.0.0.1:{port}")
+    if inline:
+        text = text.replace('process = "separate"', 'process = "inline"')
+    path.write_text(text)
     return path
 
 
-def locokit(*args: str) -> subprocess.Popen:
+def locokit(*args: str, **popen: object) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "deploy", *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True, **popen)
 
 
 def console(cfg_path: Path, console_id: str) -> subprocess.Popen:

@@ -37,12 +37,17 @@ def test_lockstep_run_writes_a_summary_and_a_log_that_reads_back(tmp_path):
         for schema, channel, message in reader.iter_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
             assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
-            decode(message_type(channel.topic), message.data)  # every record decodes
-    for topic in ("sensors", "truth", "state", "joint_command", "status"):
+            if "/foxglove/" in channel.topic:  # Foxglove's own schemas, for its 3D panel
+                assert schema.name in ("foxglove.FrameTransforms", "foxglove.JointStates")
+                json.loads(message.data)
+            else:
+                decode(message_type(channel.topic), message.data)  # every record decodes
+    for topic in ("sensors", "truth", "state", "joint_command", "status", "tick", "foxglove/tf",
+                  "foxglove/joint_states"):
         assert counts[f"locokit/a1/{topic}"] == 150, topic
     assert counts["locokit/a1/events"] == 2  # idle -> stand, stand -> walk (the config's trained policy)
     assert json.loads(meta["locokit"]["config"])["robot_id"] == "a1"
-    assert s["log_messages"] == sum(counts.values())
+    assert s["log_messages"] == sum(n for topic, n in counts.items() if "/foxglove/" not in topic)
 
 
 def test_help_explains_every_command():

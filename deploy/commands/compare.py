@@ -1,0 +1,76 @@
+"""`locokit compare A.mcap B.mcap --out DIR`: two runs aligned and compared, with a report."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from deploy.compare import compare_runs
+from deploy.compare_align import METHODS
+from deploy.progress import byte_bar
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="locokit compare",
+        description="Compare run B against run A (e.g. hardware against its simulated twin): align them in time, "
+        "then per-joint RMSE / MAE / Pearson r / DTW, base orientation and velocity differences, stops and falls, "
+        "command tracking. Writes metrics.json, joints.png, base.png and report.html to --out (docs/compare.md).",
+    )
+    p.add_argument("a", type=Path, help="the reference log (MCAP from `locokit run --log`)")
+    p.add_argument("b", type=Path, help="the log compared against it")
+    p.add_argument("--out", type=Path, required=True, help="folder for the report (created if missing)")
+    p.add_argument("--align", choices=METHODS, default="auto",
+                   help="events: the first walk start (else attack start) in both logs; xcorr: overlap-normalised "
+                   "cross-correlation of joint positions; none: the logs' own clocks; auto (default): events when "
+                   "both logs have one, else xcorr")
+    p.add_argument("--max-shift", type=float, default=5.0, help="xcorr: largest shift searched, s (default 5)")
+    p.add_argument("--dtw-window", type=float, default=0.5, help="DTW band, s (default 0.5)")
+    p.add_argument("--no-plots", action="store_true", help="metrics.json only: no PNG, no report.html")
+    p.add_argument("--progress", choices=("auto", "on", "off"), default="auto",
+                   help="progress bars while reading (auto: when stderr is a terminal)")
+    return p
+
+
+def format_summary(m: dict) -> str:
+    al = m["alignment"]
+    how = al["method"] + (f" on the {al['anchor']} start" if al["anchor"] else "")
+    joints = m["joints"]
+    rmse = [v["rmse"] for v in joints.values() if v["rmse"] is not None]
+    worst = max(joints, key=lambda j: joints[j]["rmse"] or 0.0) if joints else "-"
+    rs = [v["pearson_r"] for v in joints.values() if v["pearson_r"] is not None]
+    base = m["base"]
+    lines = [
+        f"locokit compare: {m['a']['path']} (A) vs {m['b']['path']} (B)",
+        f"  aligned by {how}: B is {al['shift_s']:+.3f} s ({al['shift_ticks']:+.2f} ticks) from A; "
+        f"overlap {m['overlap']['duration_s']:.2f} s, {m['overlap']['samples']} samples",
+        f"  joints: mean RMSE {sum(rmse) / len(rmse) if rmse else float('nan'):.4f} rad "
+        f"(worst {worst} {joints[worst]['rmse'] or 0.0:.4f}), min r {min(rs) if rs else float('nan'):.4f}, "
+        f"DTW all joints {m['joints_dtw'] or 0.0:.4f} rad",
+        f"  base: orientation diff RMS {base['orientation_diff_deg']['rms'] or 0.0:.3f} deg "
+        f"(max {base['orientation_diff_deg']['max'] or 0.0:.3f}), tilt diff RMS "
+        f"{base['tilt_diff_deg']['rms'] or 0.0:.3f} deg; lin vel RMSE "
+        + " ".join(f"{k} {v or 0.0:.3f}" for k, v in base["lin_vel_body_rmse_mps"].items()) + " m/s",
+    ]
+    for k in ("a", "b"):
+        trip, fall = m["stop"][k]["trip"], m["stop"][k]["fall"]
+        stop = (f"stop ({trip['rule']}) at {trip['time_s']:+.2f} s, roll rate {trip['roll_rate_rad_s'] or 0.0:+.2f} "
+                "rad/s" if trip else "no stop")
+        stop += f"; fall ({fall['rule']}) at {fall['time_s']:+.2f} s" if fall else "; no fall"
+        tr = (m["tracking"][k] or {}).get("rmse")
+        track = ("tracking RMSE " + " ".join(f"{c} {v or 0.0:.3f}" for c, v in tr.items())) if tr else "no tracking"
+        lines.append(f"  {k.upper()}: {stop}; {track}")
+    if "report" in m:
+        lines.append(f"  report: {Path(m['out']) / m['report']}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    enabled = {"auto": None, "on": True, "off": False}[args.progress]
+    with byte_bar(f"reading {args.a.name}", enabled=enabled) as pa, byte_bar(f"reading {args.b.name}",
+                                                                             enabled=enabled) as pb:
+        metrics = compare_runs(args.a, args.b, args.out, align=args.align, max_shift_s=args.max_shift,
+                               dtw_window_s=args.dtw_window, plots=not args.no_plots, progress=(pa, pb))
+    print(format_summary(metrics | {"out": str(args.out)}))
+    return 0

@@ -1,0 +1,60 @@
+"""A logged run killed with SIGKILL: at most the last second is lost, and the file reads back."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import pytest
+from mcap.reader import make_reader
+
+from bus.messages import Status
+from deploy.log_reader import read_run
+from deploy.log_tools import recover_log
+from tests.deploy.processes import Probe, locokit, stop, wait_for, write_config
+
+
+def last_status_s(path) -> float:
+    status = next(t for t in read_run(path).topics if t.topic.endswith("/status"))
+    return status.last_s
+
+
+@pytest.mark.parametrize("what", ["daemon", "daemon and its log writer"])
+def test_a_killed_run_loses_at_most_the_last_second(tmp_path, what):
+    cfg = write_config(tmp_path, inline=True)       # real time, the bridge inside the daemon: one clock
+    log = tmp_path / "run.mcap"
+    daemon = locokit("run", "--config", str(cfg), "--duration", "60", "--quiet", "--log", str(log),
+                     start_new_session=True)
+    probe = Probe(cfg)
+    try:
+        status = probe.watch("status", Status)
+        wait_for(lambda: status and status[-1][1].t > 3.0, 60, "3 s of the run")
+        if what == "daemon":
+            os.kill(daemon.pid, signal.SIGKILL)
+        else:
+            os.killpg(daemon.pid, signal.SIGKILL)
+        killed_at = status[-1][1].t                  # the daemon's clock, which is the log's
+        daemon.wait(10)
+    finally:
+        probe.close()
+        stop(daemon)
+    if what == "daemon":
+        # The writer is a process of its own: it sees the pipe close and finishes the file.
+        def complete() -> bool:
+            try:
+                with log.open("rb") as fh:
+                    return make_reader(fh).get_summary() is not None
+            except Exception:
+                return False
+
+        wait_for(complete, 10, "the writer to finish the file")
+        readable = log
+    else:
+        time.sleep(0.5)
+        report = recover_log(log, tmp_path / "recovered.mcap")
+        readable = tmp_path / "recovered.mcap"
+        assert report["messages"] > 0
+        with readable.open("rb") as fh:
+            assert make_reader(fh).get_summary() is not None   # a valid file again
+    assert last_status_s(readable) >= killed_at - 1.0, (last_status_s(readable), killed_at)
