@@ -134,6 +134,9 @@ class BusConfig:
                                                                  connect=("tcp/127.0.0.1:7447",)))
     # The operator console (`locokit console`), on the robot or over SSH: it needs only the daemon.
     console: ZenohConfig = field(default_factory=lambda: ZenohConfig(connect=("tcp/127.0.0.1:7447",)))
+    # `locokit record`: it listens too, so gossip introduces it to the sim and the consoles (their own topics).
+    recorder: ZenohConfig = field(default_factory=lambda: ZenohConfig(listen=("tcp/127.0.0.1:0",),
+                                                                      connect=("tcp/127.0.0.1:7447",)))
 
 
 @dataclass(frozen=True, slots=True)

@@ -27,7 +27,10 @@ def resolve(table: Mapping[str, str], seam: str, kind: str) -> type:
     return getattr(importlib.import_module(module), attr)
 
 
-def make_mujoco_bridge(cfg: RunConfig, seed: int):
+def make_mujoco_bridge(cfg: RunConfig, seed: int, initial_joint_angles: Mapping[str, float] | None = None):
+    """The sim bridge; it starts at the default pose, or at `initial_joint_angles` (a replay's logged pose)."""
+    import dataclasses
+
     from sim_bridge.model import build_model
 
     bridge_cls = resolve(BRIDGES, "bridge", cfg.bridge.kind)
@@ -37,7 +40,10 @@ def make_mujoco_bridge(cfg: RunConfig, seed: int):
             f"{cfg.robot_file} joint_names: expected the model's joints {list(built.joint_names)}, "
             f"got {list(cfg.robot.joint_names)}"
         )
-    return bridge_cls(built, cfg.robot.sim_config(), np.random.default_rng(seed))
+    sim = cfg.robot.sim_config()
+    if initial_joint_angles is not None:
+        sim = dataclasses.replace(sim, initial_joint_angles=dict(initial_joint_angles))
+    return bridge_cls(built, sim, np.random.default_rng(seed))
 
 
 def make_estimator(cfg: RunConfig):
@@ -74,7 +80,8 @@ def make_watchdog(cfg: RunConfig):
                     cfg.daemon.control_period_s)
 
 
-def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int) -> Stack:
+def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int,
+                initial_joint_angles: Mapping[str, float] | None = None) -> Stack:
     """Open every part of the run's combination; the caller closes it with `Stack.close()`."""
     policy = None
     if cfg.policy_path is not None:
@@ -96,7 +103,7 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int) -> Stack:
         stack.monitor = (InlinePublisher if lockstep else ThreadedPublisher)(transport)
         stack.closers.append(stack.monitor.close)
         if inline:
-            bridge = make_mujoco_bridge(cfg, seed)
+            bridge = make_mujoco_bridge(cfg, seed, initial_joint_angles)
         else:
             from deploy.bus_bridge import BusBridge
 

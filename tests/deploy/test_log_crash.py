@@ -58,3 +58,25 @@ def test_a_killed_run_loses_at_most_the_last_second(tmp_path, what):
         with readable.open("rb") as fh:
             assert make_reader(fh).get_summary() is not None   # a valid file again
     assert last_status_s(readable) >= killed_at - 1.0, (last_status_s(readable), killed_at)
+
+
+def test_locokit_record_records_every_process_on_the_bus(tmp_path):
+    cfg = write_config(tmp_path)
+    sim = locokit("sim", "--config", str(cfg), "--duration", "60")
+    daemon = locokit("run", "--config", str(cfg), "--mode", "stand", "--duration", "30", "--quiet")
+    probe = Probe(cfg)
+    out = tmp_path / "bus.mcap"
+    try:
+        status = probe.watch("status", Status)
+        wait_for(lambda: len(status) > 50, 60, "the daemon running")
+        recorder = locokit("record", "--config", str(cfg), "--out", str(out), "--duration", "3")
+        _, stderr = recorder.communicate(timeout=60)
+        assert recorder.returncode == 0, stderr
+    finally:
+        probe.close()
+        stop(daemon, sim)
+    counts = {t.topic.rsplit("/", 1)[-1] if "/foxglove/" not in t.topic else "foxglove/" + t.topic.rsplit("/", 1)[-1]:
+              t.count for t in read_run(out).topics}
+    # the sim's frames (200 Hz) and the daemon's status (50 Hz) and commands, over about 3 s
+    assert counts["sensors"] > 400 and counts["status"] > 100 and counts["joint_command"] > 100, counts
+    assert counts["foxglove/joint_states"] == counts["sensors"]

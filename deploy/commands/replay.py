@@ -1,0 +1,35 @@
+"""`locokit replay`: a logged run again in lockstep simulation, written to a new log."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from deploy.commands.run import format_summary
+from deploy.replay import replay
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="locokit replay",
+        description="Re-run a logged run (`locokit run --log`, in sim or on hardware) in lockstep simulation: the "
+        "same run config, seed, estimator, watchdog setting and policy (refused if its SHA-256 differs), starting "
+        "from the joint angles of the first logged sensor frame, with every logged operator input and attack "
+        "(twist, mode, operator, heartbeat, perturbation, attack) put back on the bus before the tick it reached. "
+        "Writes a new log: `locokit compare LOG OUT` compares the twin with the original. See docs/logging.md.",
+    )
+    p.add_argument("log", type=Path, help="the logged run (.mcap); a cut file: `locokit log recover` it first")
+    p.add_argument("--out", type=Path, required=True, help="the replay's log (.mcap)")
+    p.add_argument("--config", type=Path, help="run config to use (default: the path logged in the metadata)")
+    p.add_argument("--seed", type=int, help="seed of the sim's noise (default: the logged seed)")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    summary = replay(args.log, args.out, config=args.config, seed=args.seed)
+    if not args.quiet:
+        print(f"locokit replay: {summary['inputs']} logged inputs put back, start pose {summary['start_pose']}")
+        print(format_summary(summary))
+    return 0

@@ -1,0 +1,58 @@
+"""`locokit record`: every message on a robot's bus to MCAP, from a process of its own.
+
+A Zenoh session on the run config's `[bus.recorder]` endpoints taps `locokit/<robot_id>/**`;
+log times are this process's monotonic clock from its start (one clock for every sender, whose
+own `t` may be sim time or another host's clock). The file is an `McapFile` like the daemon's
+log, with the same Foxglove channels and the same flushes.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from bus import topics
+from deploy.config import RunConfig
+from deploy.mcap_log import McapFile
+from deploy.runner import log_metadata
+
+
+def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = None,
+               stop: threading.Event | None = None) -> dict[str, Any]:
+    """Record until `duration_s` has passed, `stop` is set, or Ctrl-C; returns counts."""
+    from bus.zenoh_transport import ZenohTransport
+
+    stop = stop or threading.Event()
+    meta = log_metadata(cfg, seed=-1, lockstep=False, mode="", twist=(0.0, 0.0, 0.0), recorder=True)
+    file = McapFile(out, robot_id=cfg.robot_id, metadata=meta, base_frame=cfg.robot.model.base_link)
+    lock = threading.Lock()
+    t0 = time.monotonic()
+    keys: dict[str, int] = {}
+
+    def on_payload(key: str, payload: bytes) -> None:
+        stamp = int((time.monotonic() - t0) * 1e9)
+        with lock:
+            if not stop.is_set():
+                file.add(key, stamp, payload)
+                keys[key] = keys.get(key, 0) + 1
+
+    transport = ZenohTransport(cfg.bus.recorder)
+    try:
+        transport.tap(f"{topics.PREFIX}/{cfg.robot_id}", on_payload)
+        try:
+            while not stop.wait(0.1):
+                if duration_s is not None and time.monotonic() - t0 >= duration_s:
+                    break
+                with lock:  # a quiet bus still gets its data to disk
+                    file.flush()
+        except KeyboardInterrupt:  # Ctrl-C / SIGTERM: a clean end of the file
+            pass
+    finally:
+        stop.set()
+        transport.close()
+        with lock:
+            file.close()
+    return {"log": str(out), "duration_s": time.monotonic() - t0, "messages": file.messages,
+            "topics": dict(sorted(keys.items()))}
