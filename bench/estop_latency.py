@@ -26,7 +26,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bus.messages import JointCommand, ModeRequest, Status  # noqa: E402
+from bus.messages import Event, JointCommand, ModeRequest, Status  # noqa: E402
 from tests.deploy.processes import Probe, console, locokit, stop, write_config  # noqa: E402
 
 TARGET_MS = 25.0
@@ -44,6 +44,7 @@ def measure(probe: Probe, operator, count: int, rng: np.random.Generator) -> tup
     status = probe.watch("status", Status)
     commands = probe.watch("joint_command", JointCommand)
     requests = probe.watch("mode", ModeRequest)
+    events = probe.watch("events", Event)
 
     def mode() -> str | None:
         return status[-1][1].mode if status else None
@@ -66,14 +67,21 @@ def measure(probe: Probe, operator, count: int, rng: np.random.Generator) -> tup
             operator.type_keys(b"r")
             time.sleep(0.05)
             operator.type_keys(b"y")
-            _wait(lambda: mode() == "idle", 5, "idle after reset")
+            try:
+                _wait(lambda: mode() == "idle", 5, "idle after reset")
+            except TimeoutError as exc:
+                refused = [e.detail for _, e in list(events) if e.kind == "refused"][-1:]
+                raise TimeoutError(f"{exc}; last refusal: {refused}") from None
         time.sleep(0.05 + rng.uniform(0.0, 0.02))
         stand.append(latency(b"s", stiff=True)[1])
         _wait(lambda: mode() == "stand", 5, "stand")
         time.sleep(0.1 + rng.uniform(0.0, 0.02))
         typed, seconds = latency(b" ", stiff=False)
         estop.append(seconds)
-        console_part.append(next(t for t, r in list(requests) if t > typed and r.mode == "damp") - typed)
+        # the probe hears the console directly only once gossip has introduced them
+        heard = next((t for t, r in list(requests) if t > typed and r.mode == "damp"), None)
+        if heard is not None:
+            console_part.append(heard - typed)
         _wait(lambda: mode() == "damp", 5, "damp")
     return estop, stand, console_part
 

@@ -8,6 +8,7 @@ key handler itself. Every other key goes through one table, so a pending prompt 
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
 from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
@@ -253,6 +254,9 @@ def run_console(cfg: RunConfig, console_id: str, options: LinkOptions | None = N
     from deploy.console.gamepad import open_gamepad
 
     ranges = command_ranges(cfg)
+    # The e-stop key is read on the terminal driver's input thread; it must not wait the default 5 ms for
+    # the GIL while the UI thread renders.
+    sys.setswitchinterval(0.0005)
     # Opened before the UI takes the terminal, so a wrong path is a plain error message.
     pad = open_gamepad(gamepad_path) if gamepad_path else None
     transport = ZenohTransport(cfg.bus.console)
