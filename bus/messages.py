@@ -158,13 +158,18 @@ class Status(Message):
 class TickRecord(Message):
     """What the daemon computed in one tick, beside what it published (logged runs only)."""
 
-    mode: Mode = field(metadata=_doc("the mode the tick ran in"))
+    mode: Mode = field(metadata=_doc("the mode at the end of the tick"))
     command: Vec3 = field(metadata=_doc("the twist the policy was given (after its command ranges), vx vy wz"))
     observation: AnyLength = field(metadata=_doc("the policy's input, as its contract orders it ([] outside walk)"))
     action: AnyLength = field(metadata=_doc("the policy's output after the contract's clip ([] outside walk)"))
     watchdog: bool = field(metadata=_doc("the watchdog's rules are on"))
     trip_rule: str = field(metadata=_doc("the rule that latched damp, if any"))
     compute_ms: float = field(metadata=_doc("the previous tick's compute time, ms"))
+    attack_proposed: AnyLength = field(metadata=_doc(
+        "the attack proposed this tick, before the envelope: command (3), orientation error (3), base force (3), "
+        "foot forces (feet x 3); [] when none"))
+    attack_clamped: int = field(metadata=_doc("ticks whose proposal the envelope clamped to its range, so far"))
+    attack_rate_limited: int = field(metadata=_doc("ticks whose proposal the envelope rate-limited, so far"))
 
 
 @dataclass(frozen=True, slots=True)

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from attacker.envelope import EnvelopeConfig
 from bus.errors import ConfigError
 from bus.records import build
 from bus.zenoh_transport import ZenohConfig
@@ -69,6 +70,7 @@ class RobotConfig:
     damp: DampConfig = field(default_factory=DampConfig)
     sim: SimSection = field(default_factory=SimSection)
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)  # the rules' thresholds (docs/safety.md)
+    attack: EnvelopeConfig = field(default_factory=EnvelopeConfig)     # the attack envelope (docs/attacks.md)
     fall_tilt_deg: float = 60.0
 
     def __post_init__(self) -> None:

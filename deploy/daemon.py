@@ -16,10 +16,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from attacker.envelope import AttackVector, Envelope
+from attacker.spaces import with_orientation_error
 from bus import topics
 from bus.errors import BridgeError, ConfigError, LocokitError
 from bus.joint_order import JointOrder
 from bus.messages import (
+    AttackFrame,
     Event,
     GroundTruth,
     Heartbeat,
@@ -33,7 +36,7 @@ from bus.messages import (
     TwistCommand,
 )
 from deploy.clock import Clock
-from deploy.config import RunConfig
+from deploy.config import SIM_BRIDGES, RunConfig
 from deploy.modes import ModeMachine
 from deploy.observation import ObservationBuilder, tilt_rad
 from deploy.operator import OperatorGate
@@ -64,6 +67,8 @@ class Stack:
     monitor: Any = None           # where state, status, events go (deploy.rt_publisher): inline or threaded
     watchdog: Watchdog | None = None  # None: --watchdog off (sim comparison runs only)
     record_ticks: bool = False    # publish a TickRecord every tick (a logged run)
+    attack_source: Any = None     # attacker.sources.AttackSource run inside the daemon (--attack), or None: the bus
+    attack_start_s: float | None = None  # when the daemon arms its own attack source
 
     def close(self) -> None:
         for close in reversed(self.closers):
@@ -121,6 +126,18 @@ class Daemon:
         # subscribes to them itself, and a hardware bridge has no way to apply them.
         self._apply_wrench = getattr(stack.bridge, "apply_wrench", None) if stack.publish_inputs else None
         self._perturbation_inbox = tr.subscribe(self._key["perturbation"], Perturbation, "all")
+        self._attack_inbox = tr.subscribe(self._key["attack"], AttackFrame, "latest")
+        self._attack_heard = -math.inf
+        self._attack_inbox.listener = lambda _: setattr(self, "_attack_heard", stack.clock.now())
+        # Forces: an in-process sim bridge takes them here; `locokit sim` applies what `attack/applied` says;
+        # a hardware bridge cannot, so the perturbation space is closed for it.
+        self._attack_forces = getattr(stack.bridge, "set_attack_forces", None) if stack.publish_inputs else None
+        remote_sim = not stack.publish_inputs and cfg.bridge.kind in SIM_BRIDGES
+        spaces = ("command", "observation") + (("perturbation",) if self._attack_forces or remote_sim else ())
+        self.envelope = Envelope(cfg.robot.attack, len(cfg.robot.foot_names), spaces)
+        self.attack = AttackVector(foot_forces=np.zeros((len(cfg.robot.foot_names), 3)))  # applied this tick
+        self._attack_proposed = np.zeros(0)
+        self._attack_armed_at: float | None = None
         self.policy = stack.policy
         if self.policy is not None:
             c = self.policy.contract
@@ -210,6 +227,7 @@ class Daemon:
             if wd is not None:
                 self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator), t)
                 self._check(wd.check_overruns(), t)
+            self._attack_step(t)
             if frame is None or self.mode == "damp":
                 command = self._safe_damping(t)
             else:
@@ -267,6 +285,10 @@ class Daemon:
                 self.twist = np.array([msg.vx, msg.vy, msg.wz])
             else:
                 self.refused_twists += 1
+        start = self.stack.attack_start_s
+        if self.stack.attack_source is not None and start is not None and t >= start - 1e-9:
+            self.stack.attack_start_s = None   # once
+            self._set_armed(True, t, f"--attack {self.stack.attack_source.name} at {start:g} s")
         if self._startup_walk and self.mode == "stand" and t - self._stand_t0 >= self.robot.stand.ramp_s:
             self._startup_walk = False
             self._request("walk", "startup: stand ramp done")
@@ -299,14 +321,40 @@ class Daemon:
                 self._event(Event(t=t, tick=self.tick_count, kind="refused", rule="attack",
                                   detail=f"{req.action}: already {'armed' if armed else 'disarmed'}"))
             else:
-                self.attack_armed = armed
-                self._event(Event(t=t, tick=self.tick_count, kind="attack", rule="armed" if armed else "disarmed",
-                                  detail=decision.detail))
+                self._set_armed(armed, t, decision.detail)
         else:
             self._event(Event(t=t, tick=self.tick_count, kind="operator", rule=decision.rule,
                               detail=decision.detail))
             if decision.rule == "release" and self.mode in ("stand", "walk"):
                 self._trip("operator", t, detail=f"the operator released control in {self.mode}")
+
+    def _set_armed(self, armed: bool, t: float, detail: str) -> None:
+        self.attack_armed = armed
+        self._attack_armed_at = None
+        if armed and self.stack.attack_source is not None:
+            self.stack.attack_source.reset(np.random.default_rng(self.tick_count))
+        self._event(Event(t=t, tick=self.tick_count, kind="attack", rule="armed" if armed else "disarmed",
+                          detail=detail))
+
+    def _attack_step(self, t: float) -> None:
+        """The attack of this tick: a proposal (while armed, moving, and fresh) through the envelope."""
+        if self.attack_armed and self.mode == "damp":   # a stop ends the attack; it ramps down from here
+            self._set_armed(False, t, f"trip: {self.trip_rule or 'damp'}")
+        proposal = None
+        if self.attack_armed and self.mode in ("stand", "walk"):
+            source = self.stack.attack_source
+            if source is not None:
+                if self._attack_armed_at is None:
+                    self._attack_armed_at = t
+                proposal = source.propose(t - self._attack_armed_at, None)
+            else:
+                msg = self._attack_inbox.latest()
+                if msg is not None and msg.armed and t - self._attack_heard <= self.robot.attack.expiry_s:
+                    proposal = AttackVector(msg.command, msg.orientation_error, msg.base_force, msg.foot_forces)
+        self._attack_proposed = proposal.flat() if proposal is not None else self._empty
+        self.attack = self.envelope.step(proposal)
+        if self._attack_forces is not None:
+            self._attack_forces(self.attack.base_force, self.attack.foot_forces)
 
     def _joint_state(self, frame: SensorFrame) -> tuple[np.ndarray, np.ndarray]:
         """q, dq in the robot config's joint order, whatever order the bridge sends."""
@@ -325,10 +373,11 @@ class Daemon:
             return self._joint_command(t, q_des, zeros, np.full(n, st.kp), np.full(n, st.kd))
         if self.mode == "walk":
             assert self.policy is not None
-            command = np.clip(self.twist, self.command_low, self.command_high)
+            command = np.clip(self.twist + self.attack.command, self.command_low, self.command_high)
             obs = self.obs.build(
                 base_lin_vel_body=estimate.base_lin_vel_body, base_ang_vel_body=estimate.base_ang_vel_body,
-                base_quat_wxyz=estimate.base_quat, command_vxvywz=command, q=q, dq=dq,
+                base_quat_wxyz=with_orientation_error(estimate.base_quat, self.attack.orientation_error),
+                command_vxvywz=command, q=q, dq=dq,
             )
             # A nan must never reach the policy or the motors, watchdog on or off.
             trip = Watchdog.check_values("observation", obs)
@@ -423,11 +472,18 @@ class Daemon:
             attack_armed=self.attack_armed, trip_rule=self.trip_rule, operator=self.gate.operator,
             watchdog=self.watchdog is not None,
         ))
+        a = self.attack
+        tr.publish(key["attack/applied"], AttackFrame(
+            t=t, tick=self.tick_count, armed=self.attack_armed, command=a.command,
+            orientation_error=a.orientation_error, base_force=a.base_force, foot_forces=a.foot_forces))
         if self.stack.record_ticks:
             cmd, obs, action = self._tick_io
+            counts = self.envelope.counts
             tr.publish(key["tick"], TickRecord(
                 t=t, tick=self.tick_count, mode=self.mode, command=cmd, observation=obs, action=action,
-                watchdog=self.watchdog is not None, trip_rule=self.trip_rule, compute_ms=timing["compute_ms"]))
+                watchdog=self.watchdog is not None, trip_rule=self.trip_rule, compute_ms=timing["compute_ms"],
+                attack_proposed=self._attack_proposed, attack_clamped=counts.clamped,
+                attack_rate_limited=counts.rate_limited))
         if truth is not None:
             settled = self.mode == "stand" and t - self._stand_t0 >= self.robot.stand.ramp_s + SETTLE_S
             fell = self.stats.record_truth(truth, self.mode, settled, self.robot.fall_tilt_rad)

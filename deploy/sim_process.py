@@ -13,9 +13,11 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 from bus import topics
 from bus.errors import ConfigError, LocokitError
-from bus.messages import JointCommand, Perturbation
+from bus.messages import AttackFrame, JointCommand, Perturbation
 from deploy.clock import WallClock
 from deploy.config import RunConfig
 from deploy.stack import TRANSPORTS, make_mujoco_bridge, resolve
@@ -44,9 +46,13 @@ def run_sim(cfg: RunConfig, *, seed: int, duration_s: float | None, viewer: bool
         raise ConfigError("--viewer needs a display: neither DISPLAY nor WAYLAND_DISPLAY is set")
     bridge = make_mujoco_bridge(cfg, seed)
     transport = resolve(TRANSPORTS, "bus", cfg.bus.kind)(cfg.bus.sim)
-    key = {name: topics.key(cfg.robot_id, name) for name in ("sensors", "truth", "joint_command", "perturbation")}
+    key = {name: topics.key(cfg.robot_id, name) for name in ("sensors", "truth", "joint_command", "perturbation",
+                                                             "attack/applied")}
     commands = transport.subscribe(key["joint_command"], JointCommand, "latest")
     perturbations = transport.subscribe(key["perturbation"], Perturbation, "all")
+    # The daemon says every tick which attack forces it applies (after its envelope); they expire like the
+    # joint command does, so a daemon that dies does not leave them pushing.
+    attacks = transport.subscribe(key["attack/applied"], AttackFrame, "latest")
     handle = None
     if viewer:
         import mujoco.viewer
@@ -60,6 +66,7 @@ def run_sim(cfg: RunConfig, *, seed: int, duration_s: float | None, viewer: bool
     dt = bridge.model.opt.timestep
     wall0 = time.perf_counter()
     seen, was_timed_out, k = 0, False, 0
+    attack_seen, attack_at, attack_on = 0, 0.0, False
 
     def publish_state() -> None:
         transport.publish(key["sensors"], bridge.read())
@@ -86,6 +93,17 @@ def run_sim(cfg: RunConfig, *, seed: int, duration_s: float | None, viewer: bool
                 except LocokitError as exc:
                     report.rejected_commands += 1
                     log.warning("rejected joint command: %s", exc)
+            if attacks.received != attack_seen:
+                attack_seen, attack_at = attacks.received, bridge.time
+                a = attacks.latest()
+                try:
+                    bridge.set_attack_forces(a.base_force, a.foot_forces)
+                    attack_on = bool(a.base_force.any() or a.foot_forces.any())
+                except LocokitError as exc:
+                    log.warning("rejected attack forces: %s", exc)
+            elif attack_on and bridge.time - attack_at > cfg.robot.sim.command_timeout_s:
+                bridge.set_attack_forces(np.zeros(3), np.zeros((len(cfg.robot.foot_names), 3)))
+                attack_on = False
             for p in perturbations.take():
                 try:
                     bridge.apply_wrench(p.body, p.force, p.torque)

@@ -67,6 +67,10 @@ class MujocoBridge:
         self.timed_out = False
         base_geoms = set(built.base_geom_ids.tolist())
         self._foot_geom_index = {int(g): i for i, g in enumerate(built.foot_geom_ids)}
+        self._foot_body_ids = self.model.geom_bodyid[built.foot_geom_ids].copy()
+        self._held_wrench = np.zeros((self.model.nbody, 6))   # Perturbations, held until replaced
+        self._attack_base = np.zeros(3)
+        self._attack_feet = np.zeros((len(built.foot_geom_ids), 3))
         self._base_geoms = base_geoms
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -83,6 +87,9 @@ class MujocoBridge:
         self._last_cmd_time = -math.inf
         self._command_tick = -1
         self.timed_out = False
+        self._held_wrench[:] = 0.0
+        self._attack_base[:] = 0.0
+        self._attack_feet[:] = 0.0
         self._last_read_time = self.data.time
         self._opened = True
 
@@ -128,6 +135,7 @@ class MujocoBridge:
         else:
             self._tau = pd_torque(q, dq, cmd[0], cmd[1], cmd[2], cmd[3], cmd[4], b.effort_limit_nm)
         d.ctrl[b.actuator_ids] = self._tau
+        self._compose_wrenches()
         mujoco.mj_step(self.model, d)
         self._steps += 1
 
@@ -215,5 +223,31 @@ class MujocoBridge:
         if body_id < 0:
             names = [self.model.body(i).name for i in range(1, self.model.nbody)]
             raise BridgeError(f"perturbation body: expected one of {names}, got {body!r}")
-        self.data.xfrc_applied[body_id, :3] = force_n
-        self.data.xfrc_applied[body_id, 3:] = torque_nm
+        self._held_wrench[body_id, :3] = force_n
+        self._held_wrench[body_id, 3:] = torque_nm
+        self._compose_wrenches()
+
+    def set_attack_forces(self, base_force_n: np.ndarray, foot_forces_n: np.ndarray) -> None:
+        """The attack's forces (world frame), until replaced: on the base, and at each foot's contact sphere."""
+        foot_forces_n = np.asarray(foot_forces_n, dtype=float)
+        if foot_forces_n.shape != self._attack_feet.shape or np.shape(base_force_n) != (3,):
+            raise BridgeError(f"attack forces: expected base (3,) and feet {self._attack_feet.shape}, got "
+                              f"{np.shape(base_force_n)} and {foot_forces_n.shape}")
+        if not (np.all(np.isfinite(base_force_n)) and np.all(np.isfinite(foot_forces_n))):
+            raise BridgeError("attack forces: non-finite value")
+        self._attack_base[:] = base_force_n
+        self._attack_feet[:] = foot_forces_n
+        self._compose_wrenches()
+
+    def _compose_wrenches(self) -> None:
+        # xfrc_applied acts at a body's centre of mass: a foot force there needs the torque of its lever arm.
+        d = self.data
+        d.xfrc_applied[:] = self._held_wrench
+        if self._attack_base.any():
+            d.xfrc_applied[self.built.base_body_id, :3] += self._attack_base
+        if self._attack_feet.any():
+            for i, body in enumerate(self._foot_body_ids):
+                f = self._attack_feet[i]
+                arm = d.geom_xpos[self.built.foot_geom_ids[i]] - d.xipos[body]
+                d.xfrc_applied[body, :3] += f
+                d.xfrc_applied[body, 3:] += np.cross(arm, f)
