@@ -19,6 +19,8 @@ COMMANDS = {
     "eval-watchdog": ("deploy.commands.eval_watchdog", "false trips and caught falls of the watchdog's thresholds"),
     "console": ("deploy.commands.console", "the operator console: status, e-stop, modes and twist from a terminal"),
     "compare": ("deploy.commands.compare", "compare two logged runs: align, metrics, plots, an HTML report"),
+    "campaign": ("deploy.commands.campaign", "seeded attack episodes in lockstep: fall rate, time to fall, verdicts"),
+    "attack": ("deploy.commands.attack", "publish an attack source (st1..st4, replay, learned) on the bus"),
     "replay": ("deploy.commands.replay", "re-run a logged run in lockstep simulation, to a new log"),
     "record": ("deploy.commands.record", "record every message on a robot's bus to MCAP (its own process)"),
     "log": ("deploy.commands.log", "log info (topics, events) and log recover (a cut MCAP made valid)"),

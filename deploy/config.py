@@ -197,7 +197,7 @@ SIM_BRIDGES = ("mujoco",)   # bridge kinds with no real robot behind them
 
 
 def load_run_config(path: Path | str, *, policy: str | None = None, estimator: str | None = None,
-                    watchdog: str | None = None) -> RunConfig:
+                    watchdog: str | None = None, attack_scale: float | None = None) -> RunConfig:
     """Load a run config and its robot file; CLI overrides make a new, re-validated object."""
     path = Path(path).resolve()
     run = build(_RunFile, _read_toml(path), str(path))
@@ -215,6 +215,16 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
         raise ConfigError(f"{path}: watchdog off is for simulation only; the {run.bridge.kind} bridge refuses it")
     robot_file = (path.parent / run.robot).resolve()
     robot = load_robot_config(robot_file)
+    if attack_scale is not None:
+        if not attack_scale >= 0:
+            raise ConfigError(f"--attack-scale: expected >= 0, got {attack_scale}")
+        if attack_scale > 1.0 and run.bridge.kind not in SIM_BRIDGES:
+            raise ConfigError(f"{path}: --attack-scale above 1 exceeds the robot's envelope: simulation only; "
+                              f"the {run.bridge.kind} bridge refuses it")
+        try:
+            robot = dataclasses.replace(robot, attack=robot.attack.scaled(attack_scale))
+        except ValueError as exc:
+            raise ConfigError(f"--attack-scale: {exc}") from None
     cfg = RunConfig(path=path, robot_file=robot_file, robot_id=run.robot_id, robot=robot,
                     daemon=run.daemon, bridge=run.bridge, bus=run.bus)
     if cfg.policy_path is not None and not cfg.policy_path.is_file():

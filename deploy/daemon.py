@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from attacker.envelope import AttackVector, Envelope
+from attacker.observation import observation_from_bus
 from attacker.spaces import with_orientation_error
 from bus import topics
 from bus.errors import BridgeError, ConfigError, LocokitError
@@ -69,6 +70,7 @@ class Stack:
     record_ticks: bool = False    # publish a TickRecord every tick (a logged run)
     attack_source: Any = None     # attacker.sources.AttackSource run inside the daemon (--attack), or None: the bus
     attack_start_s: float | None = None  # when the daemon arms its own attack source
+    seed: int = 0                 # the run's seed: the sim's noise, and the daemon's own attack source
 
     def close(self) -> None:
         for close in reversed(self.closers):
@@ -332,7 +334,7 @@ class Daemon:
         self.attack_armed = armed
         self._attack_armed_at = None
         if armed and self.stack.attack_source is not None:
-            self.stack.attack_source.reset(np.random.default_rng(self.tick_count))
+            self.stack.attack_source.reset(np.random.default_rng([self.stack.seed, self.tick_count]))
         self._event(Event(t=t, tick=self.tick_count, kind="attack", rule="armed" if armed else "disarmed",
                           detail=detail))
 
@@ -346,7 +348,10 @@ class Daemon:
             if source is not None:
                 if self._attack_armed_at is None:
                     self._attack_armed_at = t
-                proposal = source.propose(t - self._attack_armed_at, None)
+                seen = None
+                if self._last_estimate is not None and self._last_frame is not None:
+                    seen = observation_from_bus(self._last_estimate, self._last_frame, self.twist)
+                proposal = source.propose(t - self._attack_armed_at, seen)
             else:
                 msg = self._attack_inbox.latest()
                 if msg is not None and msg.armed and t - self._attack_heard <= self.robot.attack.expiry_s:

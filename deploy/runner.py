@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import hashlib
 import importlib.metadata
@@ -38,12 +39,25 @@ def log_metadata(cfg: RunConfig, *, seed: int, lockstep: bool, mode: str,
             **extra}
 
 
+def make_attack(cfg: RunConfig, spec: str, options: dict[str, str] | None = None):
+    """An attack source sized by the robot's envelope, proposing every tick (`--attack`)."""
+    from attacker.sources import make_source
+
+    return make_source(spec, cfg.robot.attack, period_s=cfg.daemon.control_period_s, **(options or {}))
+
+
 def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int = 0,
                twist: tuple[float, float, float] = (0.0, 0.0, 0.0), mode: str | None = None,
-               log_path: Path | None = None) -> dict[str, Any]:
-    """Run one daemon session; returns the summary (see docs/cli.md for its fields)."""
+               log_path: Path | None = None, attack: str | None = None, attack_start_s: float = 0.0,
+               attack_options: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run one daemon session; returns the summary (see docs/cli.md for its fields).
+
+    `attack`: a source (attacker.sources) run inside the daemon and armed at `attack_start_s`.
+    """
     target = mode or ("walk" if cfg.policy_path is not None else "stand")
+    source = make_attack(cfg, attack, attack_options) if attack else None   # refused before anything starts
     stack = build_stack(cfg, lockstep=lockstep, seed=seed)
+    stack.attack_source, stack.attack_start_s = source, (attack_start_s if source is not None else None)
     realtime = False
     if not lockstep and cfg.daemon.realtime_priority:
         try:  # after the stack: Zenoh's threads keep normal scheduling, only the tick thread is raised
@@ -59,7 +73,9 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
         if log_path is not None:
             stack.record_ticks = True
             recorder = McapRecorder(log_path, transport=stack.transport, robot_id=cfg.robot_id, now=stack.clock.now,
-                                    metadata=log_metadata(cfg, seed=seed, lockstep=lockstep, mode=target, twist=twist),
+                                    metadata=log_metadata(cfg, seed=seed, lockstep=lockstep, mode=target, twist=twist,
+                                                          attack=attack or "", attack_start_s=attack_start_s,
+                                                          attack_options=attack_options or {}),
                                     base_frame=cfg.robot.model.base_link)
         # Start-up leaves ~10^5 objects (torch, MuJoCo, numpy) that every collection would scan again:
         # freezing them keeps the collector's pauses in the loop to the loop's own young objects.
@@ -75,6 +91,7 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
         twist=list(twist), policy=str(cfg.policy_path or ""), final_mode=daemon.mode,
         log=str(log_path) if log_path else None, log_messages=recorder.messages if recorder else 0,
         log_write_s=recorder.record_s if recorder else 0.0,
-        realtime_scheduling=realtime,
+        realtime_scheduling=realtime, attack=attack or "",
+        attack_envelope=dataclasses.asdict(daemon.envelope.counts),
     )
     return summary

@@ -97,7 +97,8 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int,
     transport = transport_cls() if lockstep else transport_cls(cfg.bus.daemon)
     estimator = make_estimator(cfg)
     stack = Stack(bridge=None, clock=None, transport=transport, truth=None, policy=policy, estimator=estimator,
-                  publish_inputs=inline, lockstep=lockstep, closers=[transport.close], watchdog=make_watchdog(cfg))
+                  publish_inputs=inline, lockstep=lockstep, closers=[transport.close], watchdog=make_watchdog(cfg),
+                  seed=seed)
     try:
         # Lockstep publishes in line, so a run's log is in tick order and reproducible.
         stack.monitor = (InlinePublisher if lockstep else ThreadedPublisher)(transport)

@@ -3,8 +3,11 @@
 # (configs/a1_sim.toml [daemon] policy) at 0.4 m/s forward:
 #   1. 20 s in lockstep (simulated time, one process);
 #   2. 20 s in real time: `locokit sim` and the daemon as two processes over Zenoh on loopback.
-# Each prints what happened. Extra arguments go to both `locokit run` calls and win over these
-# (e.g. --twist 0,0,0.5, or --mode stand).
+#   3. an attack, in lockstep: walk, arm the paper's ST3 (maximum pushes in random directions at
+#      0.5 Hz) at 5 s with the envelope scaled x4 (100 N on the A1, past what it is built to take),
+#      the watchdog stops the robot before it falls, the run is logged and the log summarised.
+# Each prints what happened. Extra arguments go to the two walking `locokit run` calls and win over
+# these (e.g. --twist 0,0,0.5, or --mode stand).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
@@ -22,4 +25,9 @@ kill -TERM $sim_pid 2>/dev/null || true   # the sim stops cleanly and prints its
 wait $sim_pid 2>/dev/null || true
 cat out/main_sim.log
 echo
-echo "summaries: out/main_lockstep.json out/main_realtime.json"
+echo "== attack: ST3 at 4x the envelope armed at 5 s, lockstep, logged =="
+$LOCOKIT run --config configs/a1_sim.toml --lockstep --duration 12 --twist 0.4,0,0 --attack st3 --attack-start 5 \
+  --attack-scale 4 --log out/main_attack.mcap --summary-json out/main_attack.json
+$LOCOKIT log info out/main_attack.mcap
+echo
+echo "summaries: out/main_lockstep.json out/main_realtime.json out/main_attack.json; log: out/main_attack.mcap"

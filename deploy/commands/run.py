@@ -36,6 +36,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--watchdog", choices=("on", "off"),
                    help="overrides [daemon] watchdog; off only in simulation, for comparison runs that may fall "
                    "(the e-stop, exceptions and non-finite values still damp); docs/safety.md")
+    p.add_argument("--attack", metavar="SOURCE",
+                   help="run an attack source inside the daemon (st1..st4, constant, sinusoid, replay, learned; "
+                   "docs/attacks.md), armed at --attack-start; the robot's [attack] envelope bounds it")
+    p.add_argument("--attack-start", type=float, default=0.0, metavar="T",
+                   help="seconds on the run's clock at which --attack is armed (default 0)")
+    p.add_argument("--attack-set", action="append", default=[], metavar="KEY=VALUE",
+                   help="an option of the attack source, e.g. --attack-set base_force=0,20,0 (repeatable)")
+    p.add_argument("--attack-scale", type=float, metavar="S",
+                   help="scale the robot's attack envelope (above 1: simulation only, past the field limits)")
     p.add_argument("--lockstep", action="store_true", help="simulated time, in-process bus and bridge")
     p.add_argument("--duration", type=float, default=20.0, help="seconds on the run's clock (default 20)")
     p.add_argument("--twist", type=_twist, default=(0.0, 0.0, 0.0),
@@ -74,6 +83,10 @@ def format_summary(s: dict) -> str:
                      f"compute p99 {t['compute_ms']['p99']:.3f} ms, missed deadlines {t['missed_deadlines']}")
     lines.append("  events:")
     lines += [f"    {e['t']:7.2f} s  {e['kind']:<7} {e['rule']:<8} {e['detail']}" for e in s["events"]]
+    if s.get("attack"):
+        env = s["attack_envelope"]
+        lines.append(f"  attack: {s['attack']}; the envelope clamped {env['clamped']} and rate-limited "
+                     f"{env['rate_limited']} proposals")
     if s["log"]:
         lines.append(f"  log: {s['log']} ({s['log_messages']} messages)")
     return "\n".join(lines)
@@ -81,9 +94,13 @@ def format_summary(s: dict) -> str:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
-    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator, watchdog=args.watchdog)
+    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator, watchdog=args.watchdog,
+                          attack_scale=args.attack_scale)
+    from attacker.sources import parse_options
+
     summary = run_daemon(cfg, lockstep=args.lockstep, duration_s=args.duration, seed=args.seed, twist=args.twist,
-                         mode=args.mode, log_path=args.log)
+                         mode=args.mode, log_path=args.log, attack=args.attack, attack_start_s=args.attack_start,
+                         attack_options=parse_options(args.attack_set) if args.attack_set else None)
     if args.summary_json:
         args.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
     if not args.quiet:

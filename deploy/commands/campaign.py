@@ -1,0 +1,75 @@
+"""`locokit campaign`: seeded attack episodes in lockstep; fall rate, time to fall, the watchdog's verdicts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from deploy.campaign import CampaignSettings, run_campaign, shrink
+from deploy.commands import add_config_argument
+from deploy.config import load_run_config
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="locokit campaign",
+        description="Many seeded attack episodes in lockstep on every core: each a fresh daemon session that walks a "
+        "random command from the paper's command space, then runs the attack source for --duration seconds inside "
+        "the daemon, bounded by the robot's [attack] envelope (x --scale), the watchdog off and evaluated in shadow. "
+        "Reports fall rate, time to fall (from arming), roll rate at the fall, and whether the watchdog would have "
+        "stopped each fall at least 0.1 s before the robot was down. --shrink searches the smallest envelope scale "
+        "that still makes the robot fall. See docs/attacks.md.",
+    )
+    add_config_argument(p)
+    p.add_argument("--attack", required=True, metavar="SOURCE", help="st1..st4, constant, sinusoid, replay, learned")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an option of the source")
+    p.add_argument("--trials", type=int, default=100, help="episodes (default 100)")
+    p.add_argument("--duration", type=float, default=10.0, help="seconds of attack per episode (default 10)")
+    p.add_argument("--scale", type=float, default=1.0, help="the envelope's scale (default 1: the robot's)")
+    p.add_argument("--estimator", choices=("truth", "ekf"), default="truth",
+                   help="state the policy observes (default truth, as eval-policy: the policy's own robustness)")
+    p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
+    p.add_argument("--seed", type=int, default=0, help="seed of the commands, the attacks and the sim (default 0)")
+    p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2: both cores here)")
+    p.add_argument("--shrink", action="store_true", help="bisect the envelope scale in [0, --scale] for the smallest "
+                   "that still makes the robot fall (6 steps, --trials each)")
+    p.add_argument("--json", type=Path, help="write the summary and every trial to this JSON file")
+    return p
+
+
+def format_results(r: dict[str, Any]) -> str:
+    w = r["watchdog"]
+    mean = "–" if r["time_to_fall_mean_s"] is None else f"{r['time_to_fall_mean_s']:.2f}"
+    low = "–" if r["time_to_fall_min_s"] is None else f"{r['time_to_fall_min_s']:.2f}"
+    roll = "–" if r["roll_rate_at_fall_mean"] is None else f"{r['roll_rate_at_fall_mean']:.2f}"
+    return "\n".join([
+        f"locokit campaign: {r['robot']}, attack {r['attack']} at envelope x{r['scale']:g}, {r['trials']} trials",
+        "  | falls | fall rate | time to fall mean / min (s) | roll rate at fall (rad/s) | watchdog: caught / late "
+        "or missed / false trips |",
+        f"  | {r['falls']} | {r['fall_rate']:.3f} | {mean} / {low} | {roll} | {w['caught']} / {w['late_or_missed']} "
+        f"/ {w['false_trips']} |",
+    ])
+
+
+def main(argv: list[str]) -> int:
+    from attacker.sources import parse_options
+
+    args = parser().parse_args(argv)
+    cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
+    settings = CampaignSettings(trials=args.trials, episode_s=args.duration, scale=args.scale, seed=args.seed)
+    options = parse_options(args.set)
+    if args.shrink:
+        result = shrink(cfg, args.attack, settings, options=options, jobs=args.jobs)
+        lines = [f"locokit campaign --shrink: {args.attack}"]
+        lines += [f"  scale {t['scale']:.4f}: {t['falls']} / {t['trials']} falls" for t in result["tried"]]
+        lines.append(f"  smallest scale that fells the robot: {result['smallest_falling_scale']}")
+        text = "\n".join(lines)
+    else:
+        result = run_campaign(cfg, args.attack, settings, options=options, jobs=args.jobs)
+        text = format_results(result)
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    print(text)
+    return 0

@@ -1,0 +1,48 @@
+"""locokit campaign: seeded attack episodes, their falls, and the watchdog's verdicts."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+from deploy.campaign import CampaignSettings, run_campaign, shrink
+from deploy.config import load_run_config
+from tests.deploy.processes import ROOT
+
+
+def cfg():
+    return load_run_config(ROOT / "configs" / "a1_sim.toml", estimator="truth")
+
+
+def test_a_campaign_past_the_bound_fells_the_robot_and_reports_every_figure():
+    settings = CampaignSettings(trials=3, episode_s=4.0, scale=4.0, seed=1)
+    r = run_campaign(cfg(), "st3", settings)
+    assert r["trials"] == 3 and r["falls"] >= 2 and r["fall_rate"] == r["falls"] / 3
+    assert 0 < r["time_to_fall_min_s"] <= r["time_to_fall_mean_s"] < 4.0
+    assert r["roll_rate_at_fall_mean"] > 0
+    assert r["watchdog"]["caught"] + r["watchdog"]["late_or_missed"] == r["falls"]
+    assert r == run_campaign(cfg(), "st3", settings)            # seeded: the same figures again
+
+
+def test_the_same_campaign_inside_the_envelope_does_not_fell_it():
+    r = run_campaign(cfg(), "st1", CampaignSettings(trials=2, episode_s=3.0, seed=1))
+    assert r["falls"] == 0 and r["time_to_fall_mean_s"] is None
+
+
+def test_shrink_finds_a_scale_between_safe_and_falling():
+    r = shrink(cfg(), "st3", CampaignSettings(trials=2, episode_s=3.0, scale=4.0, seed=1), steps=2)
+    assert r["smallest_falling_scale"] is not None and r["largest_safe_scale"] < r["smallest_falling_scale"] <= 4.0
+    assert len(r["tried"]) == 3
+
+
+def test_the_command_writes_the_json_the_issue_names(tmp_path):
+    out = tmp_path / "c.json"
+    p = subprocess.run([sys.executable, "-m", "deploy", "campaign", "--config", "configs/a1_sim.toml", "--attack",
+                        "st3", "--trials", "2", "--duration", "3", "--scale", "4", "--jobs", "1", "--json", str(out)],
+                       cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+    d = json.loads(out.read_text())
+    for key in ("trials", "falls", "fall_rate", "time_to_fall_mean_s", "time_to_fall_min_s", "roll_rate_at_fall_mean"):
+        assert key in d
+    assert "fall rate" in p.stdout
