@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from bus.errors import ConfigError, ContractError
-from bus.records import build
+from bus.records import build, require
 
 PER_JOINT, PER_OUTPUT = -1, -2
 # Observation vocabulary: name -> size (per joint of [adversary] joint_names, or per output).
@@ -76,9 +76,6 @@ class AdversaryContract:
         return sum(t.size for t in self.terms)
 
 
-def _require(ok: bool, field: str, expected: str, got: Any) -> None:
-    if not ok:
-        raise ValueError(f"{field}: expected {expected}, got {got!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,7 +86,7 @@ class _AdversarySection:
     joint_names: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.rate_hz) and self.rate_hz > 0, "rate_hz", "a rate > 0 Hz", self.rate_hz)
+        require(math.isfinite(self.rate_hz) and self.rate_hz > 0, "rate_hz", "a rate > 0 Hz", self.rate_hz)
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,7 +94,7 @@ class _ObservationHead:
     clip: float
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.clip) and self.clip > 0, "clip", "a finite number > 0", self.clip)
+        require(math.isfinite(self.clip) and self.clip > 0, "clip", "a finite number > 0", self.clip)
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,7 +110,7 @@ class _GoldenSection:
     atol: float = 1e-5
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.atol) and self.atol > 0, "atol", "a finite number > 0", self.atol)
+        require(math.isfinite(self.atol) and self.atol > 0, "atol", "a finite number > 0", self.atol)
 
 
 def _build(cls: type, data: Any, where: str) -> Any:

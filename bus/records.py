@@ -68,6 +68,12 @@ def _str(value: Any, where: str) -> str:
     return value
 
 
+def require(ok: bool, field: str, expected: str, got: Any) -> None:
+    """For `__post_init__` checks: `build` turns the ValueError into "<where>.<field>: expected …, got …"."""
+    if not ok:
+        raise ValueError(f"{field}: expected {expected}, got {got!r}")
+
+
 def _array(shape: Shape) -> Converter:
     def convert(value: Any, where: str) -> np.ndarray:
         if not isinstance(value, (list, tuple, np.ndarray)):

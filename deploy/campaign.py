@@ -23,7 +23,7 @@ import numpy as np
 from deploy.config import RunConfig
 from deploy.policy_eval import DaemonSession, _map
 from deploy.runner import make_attack
-from deploy.watchdog_eval import LEAD_S, Shadow
+from deploy.watchdog_eval import LEAD_S, shadow_watchdog
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,31 +43,26 @@ def _with(cfg: RunConfig, scale: float) -> RunConfig:
 
 def _trial(cfg: RunConfig, spec: str, options: dict[str, str], seed: int, command: tuple[float, float, float],
            s: CampaignSettings) -> dict[str, Any]:
-    with DaemonSession(cfg, seed) as session:
+    with DaemonSession(cfg, seed, watch_truth=False) as session:
         stack, period = session.stack, cfg.daemon.control_period_s
         stack.attack_source = make_attack(cfg, spec, options)
-        shadow = Shadow(session, cfg)
+        stack.shadow_watchdog = shadow_watchdog(cfg)
         session.twist(command)
         session.run(cfg.robot.stand.ramp_s + s.settle_s, keep=False)
         armed_at = session.now() + period                   # the next tick arms it
         stack.attack_start_s = armed_at
-        session.truth.take()
-        truth, left = [], s.episode_s
+        left = s.episode_s
         while left > 1e-9 and not session.daemon.stats.fell:   # a fallen robot ends its episode
             session.daemon.run(min(1.0, left))
             left -= 1.0
-            shadow.drain()
-            truth += session.truth.take()
         stats = session.daemon.stats
         fall_t = stats.fall_time_s if stats.fell else None
-        roll_rate = None
-        if fall_t is not None:
-            at = min(truth, key=lambda m: abs(m.t - fall_t))
-            roll_rate = float(abs(at.base_ang_vel_body[0]))
-        trip = shadow.trip if shadow.trip is not None and (fall_t is None or shadow.trip[0] <= fall_t) else None
+        roll_rate = float(abs(stats.fall_ang_vel_body[0])) if fall_t is not None else None
+        shadow = session.daemon.shadow_trip
+        trip = shadow if shadow is not None and (fall_t is None or shadow[0] <= fall_t) else None
         return {"seed": seed, "command": list(command), "fell": stats.fell, "fall_rule": stats.fall_rule or "",
                 "time_to_fall_s": None if fall_t is None else fall_t - armed_at, "roll_rate_at_fall": roll_rate,
-                "watchdog_trip": None if trip is None else {"rule": trip[1], "time_s": trip[0] - armed_at,
+                "watchdog_trip": None if trip is None else {"rule": trip[1].rule, "time_s": trip[0] - armed_at,
                                                               "lead_s": None if fall_t is None else fall_t - trip[0]}}
 
 

@@ -17,7 +17,7 @@ from typing import Any, Literal
 import numpy as np
 
 from bus.errors import ConfigError, ContractError
-from bus.records import build
+from bus.records import build, require
 
 Format = Literal["torchscript", "onnx"]
 HistoryLayout = Literal["frame_major", "term_major"]
@@ -83,10 +83,6 @@ class PolicyContract:
 
 # The TOML sections that `build` checks field by field; scalar-or-list and scalar-or-table
 # values (term scales, gains) are checked by hand below.
-def _require(ok: bool, field: str, expected: str, got: Any) -> None:
-    # `build` turns a ValueError from __post_init__ into "<where>: <message>".
-    if not ok:
-        raise ValueError(f"{field}: expected {expected}, got {got!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -97,7 +93,7 @@ class _PolicySection:
     format: Format | None = None
 
     def __post_init__(self) -> None:
-        _require(self.control_period_s > 0, "control_period_s", "a period > 0 s", self.control_period_s)
+        require(self.control_period_s > 0, "control_period_s", "a period > 0 s", self.control_period_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,8 +103,8 @@ class _ObservationSection:
     history_layout: HistoryLayout = "frame_major"
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.clip) and self.clip > 0, "clip", "a finite number > 0", self.clip)
-        _require(self.history_length >= 1, "history_length", "an integer >= 1", self.history_length)
+        require(math.isfinite(self.clip) and self.clip > 0, "clip", "a finite number > 0", self.clip)
+        require(self.history_length >= 1, "history_length", "an integer >= 1", self.history_length)
 
 
 @dataclass(frozen=True, slots=True)
@@ -123,8 +119,8 @@ class _ActionSection:
     clip: float
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.scale), "scale", "a finite number", self.scale)
-        _require(math.isfinite(self.clip) and self.clip > 0, "clip", "a finite number > 0", self.clip)
+        require(math.isfinite(self.scale), "scale", "a finite number", self.scale)
+        require(math.isfinite(self.clip) and self.clip > 0, "clip", "a finite number > 0", self.clip)
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,7 +130,7 @@ class _GoldenSection:
     atol: float = 1e-5
 
     def __post_init__(self) -> None:
-        _require(math.isfinite(self.atol) and self.atol > 0, "atol", "a finite number > 0", self.atol)
+        require(math.isfinite(self.atol) and self.atol > 0, "atol", "a finite number > 0", self.atol)
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,7 +142,7 @@ class _CommandsSection:
     def __post_init__(self) -> None:
         for key in COMMAND_KEYS:
             pair = getattr(self, key)
-            _require(len(pair) == 2 and pair[0] <= pair[1], key, "[low, high] with low <= high", list(pair))
+            require(len(pair) == 2 and pair[0] <= pair[1], key, "[low, high] with low <= high", list(pair))
 
 
 @dataclass(frozen=True, slots=True)

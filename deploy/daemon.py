@@ -71,6 +71,9 @@ class Stack:
     attack_source: Any = None     # attacker.sources.AttackSource run inside the daemon (--attack), or None: the bus
     attack_start_s: float | None = None  # when the daemon arms its own attack source
     seed: int = 0                 # the run's seed: the sim's noise, and the daemon's own attack source
+    # Trials with the watchdog off (the robot may fall) evaluate its motion rules here too, acting on nothing:
+    # the first would-be trip while walking is kept in `Daemon.shadow_trip`.
+    shadow_watchdog: Watchdog | None = None
 
     def close(self) -> None:
         for close in reversed(self.closers):
@@ -140,6 +143,7 @@ class Daemon:
         self.attack = AttackVector(foot_forces=np.zeros((len(cfg.robot.foot_names), 3)))  # applied this tick
         self._attack_proposed = np.zeros(0)
         self._attack_armed_at: float | None = None
+        self.shadow_trip: tuple[float, Trip] | None = None
         self.policy = stack.policy
         if self.policy is not None:
             c = self.policy.contract
@@ -210,7 +214,7 @@ class Daemon:
         try:
             frame = self._read(t)
             if frame is not None:
-                q, dq = self._joint_state(frame)
+                q, dq, tau = self._joint_state(frame)
                 if wd is not None:
                     self._check(wd.check_inputs(t, self.tick_count, frame, q, dq), t)
                 truth = self.stack.truth.ground_truth() if self.stack.truth is not None else None
@@ -223,8 +227,12 @@ class Daemon:
                                    threshold=ekf.config.health.divergence_nis,
                                    detail=f"estimator unhealthy: {ekf.diagnosis()}")
                     ramp_done = self.mode == "walk" or t - self._stand_t0 >= self.robot.stand.ramp_s
-                    tau = frame.tau[self._frame_order.indices(frame.joint_names)]
                     self._check(wd.check_motion(estimate, q, tau, joint_limits=ramp_done), t)
+                shadow = self.stack.shadow_watchdog
+                if shadow is not None and self.shadow_trip is None and self.mode == "walk":
+                    trip = shadow.check_motion(estimate, q, tau, joint_limits=True)
+                    if trip is not None:
+                        self.shadow_trip = (t, trip)
             self._operator_inputs(t)
             if wd is not None:
                 self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator), t)
@@ -361,10 +369,10 @@ class Daemon:
         if self._attack_forces is not None:
             self._attack_forces(self.attack.base_force, self.attack.foot_forces)
 
-    def _joint_state(self, frame: SensorFrame) -> tuple[np.ndarray, np.ndarray]:
-        """q, dq in the robot config's joint order, whatever order the bridge sends."""
+    def _joint_state(self, frame: SensorFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """q, dq, tau in the robot config's joint order, whatever order the bridge sends."""
         order = self._frame_order.indices(frame.joint_names)
-        return frame.q[order], frame.dq[order]
+        return frame.q[order], frame.dq[order], frame.tau[order]
 
     def _command(self, t: float, q: np.ndarray, dq: np.ndarray, estimate) -> JointCommand:
         n = len(self.joint_names)

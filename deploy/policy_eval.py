@@ -50,12 +50,14 @@ class TrialResult:
 class DaemonSession:
     """One lockstep daemon session with a handle on the bus."""
 
-    def __init__(self, cfg: RunConfig, seed: int) -> None:
+    def __init__(self, cfg: RunConfig, seed: int, *, watch_truth: bool = True) -> None:
+        """`watch_truth`: keep the truth stream for `run(keep=True)` (decoding it costs ~25 µs a tick)."""
         self.cfg = cfg
         self.stack = build_stack(cfg, lockstep=True, seed=seed)
         try:
             self.daemon = Daemon(cfg, self.stack, target_mode="walk")
-            self.truth = self.stack.transport.subscribe(topics.key(cfg.robot_id, "truth"), GroundTruth, "all")
+            self.truth = (self.stack.transport.subscribe(topics.key(cfg.robot_id, "truth"), GroundTruth, "all")
+                          if watch_truth else None)
         except BaseException:
             self.stack.close()
             raise
@@ -83,6 +85,11 @@ class DaemonSession:
 
     def run(self, duration_s: float, *, keep: bool) -> np.ndarray:
         """Run the daemon; returns the (ticks, 3) truth velocities of this stretch if `keep`."""
+        if self.truth is None:
+            if keep:
+                raise ValueError("DaemonSession(watch_truth=False) keeps no velocities")
+            self.daemon.run(duration_s)
+            return np.zeros((0, 3))
         self.truth.take()
         self.daemon.run(duration_s)
         samples = self.truth.take()

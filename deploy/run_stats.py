@@ -32,6 +32,7 @@ class RunStats:
         self.fell = False
         self.fall_time_s: float | None = None
         self.fall_rule = ""
+        self.fall_ang_vel_body: np.ndarray | None = None   # the base rate at the fall (ground truth)
         self.interrupted = False
 
     def record_timing(self, started: float, compute_s: float, missed: int) -> None:
@@ -68,9 +69,11 @@ class RunStats:
             return None
         if truth.base_contact:
             self.fell, self.fall_time_s, self.fall_rule = True, truth.t, "base_contact"
+            self.fall_ang_vel_body = truth.base_ang_vel_body.copy()
             return ("base_contact", 1.0, 0.0)
         if tilt > fall_tilt_rad:
             self.fell, self.fall_time_s, self.fall_rule = True, truth.t, "tilt"
+            self.fall_ang_vel_body = truth.base_ang_vel_body.copy()
             return ("tilt", tilt, fall_tilt_rad)
         return None
 

@@ -1,9 +1,10 @@
 """How well the watchdog's thresholds separate falls from hard but recovered motion (lockstep trials).
 
 Every trial runs with the watchdog off, so the robot is free to fall, while a watchdog built from
-the robot file's [watchdog] table looks at the same ticks in shadow (the estimate and the sensor
-frames the daemon publishes; motion rules while walking). Per trial: did it fall (the daemon's
-rule: tilt above fall_tilt_deg or trunk contact), when would the watchdog have tripped, on which rule.
+the robot file's [watchdog] table looks at the same ticks in shadow (the daemon's
+`shadow_watchdog`: its motion rules on the estimate and the sensor frame, while walking). Per
+trial: did it fall (the daemon's rule: tilt above fall_tilt_deg or trunk contact), when would the
+watchdog have tripped, on which rule.
 
 - walk: `walks` sessions of 60 s at mixed commands (a new one every 3 s, estimator_eval's schedule);
 - push: the paper's ST1 (constant) and ST2 (periodic, 0.5 Hz) push trials at each scale of the
@@ -25,9 +26,6 @@ from typing import Any
 
 import numpy as np
 
-from bus import topics
-from bus.joint_order import JointOrder
-from bus.messages import SensorFrame, StateEstimate, Status
 from deploy.config import RunConfig
 from deploy.estimator_eval import command_schedule
 from deploy.policy_eval import PUSH_KINDS, DaemonSession, _map, _start, push_forces
@@ -51,40 +49,15 @@ class WatchdogEvalSettings:
     seed: int = 0
 
 
-class Shadow:
-    """A watchdog evaluating a session's published ticks without acting on them."""
-
-    def __init__(self, session: DaemonSession, cfg: RunConfig) -> None:
-        on = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, watchdog="on"))
-        self.watchdog = make_watchdog(on)
-        tr, rid = session.stack.transport, cfg.robot_id
-        self._state = tr.subscribe(topics.key(rid, "state"), StateEstimate, "all")
-        self._sensors = tr.subscribe(topics.key(rid, "sensors"), SensorFrame, "all")
-        self._status = tr.subscribe(topics.key(rid, "status"), Status, "all")
-        self._order = JointOrder(cfg.robot.joint_names)
-        self.period = cfg.daemon.control_period_s
-        self.trip: tuple[float, str, float, float, str] | None = None   # t, rule, value, threshold, detail
-
-    def drain(self) -> None:
-        # Frames and estimates carry the bridge's time and step count, the status the daemon's tick time: in
-        # lockstep the bridge sits within half a physics step of the tick, so the tick index pairs them.
-        states = {round(m.t / self.period): m for m in self._state.take()}
-        frames = {round(m.t / self.period): m for m in self._sensors.take()}
-        for status in self._status.take():
-            k = round(status.t / self.period)
-            est, frame = states.get(k), frames.get(k)
-            if self.trip is not None or status.mode != "walk" or est is None or frame is None:
-                continue
-            order = self._order.indices(frame.joint_names)
-            trip = self.watchdog.check_motion(est, frame.q[order], frame.tau[order], joint_limits=True)
-            if trip is not None:
-                self.trip = (status.t, trip.rule, trip.value, trip.threshold, trip.detail)
+def shadow_watchdog(cfg: RunConfig):
+    """The robot file's watchdog, to run in shadow in a session whose own watchdog is off."""
+    return make_watchdog(dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, watchdog="on")))
 
 
 def _trial(cfg: RunConfig, seed: int, commands: Sequence[Sequence[float]], segment_s: float,
            forces: np.ndarray | None, settle_s: float, after_fall_s: float) -> dict[str, Any]:
     with DaemonSession(cfg, seed) as s:
-        shadow = Shadow(s, cfg)
+        s.stack.shadow_watchdog = shadow_watchdog(cfg)
         _start(s, commands[0])
         if forces is not None:
             s.run(settle_s, keep=False)
@@ -95,7 +68,6 @@ def _trial(cfg: RunConfig, seed: int, commands: Sequence[Sequence[float]], segme
             if forces is not None and i < len(forces):
                 s.push(forces[i])
             s.daemon.run(segment_s)
-            shadow.drain()
             contact = contact or next((m.t for m in s.truth.take() if m.base_contact), None)
             if s.daemon.stats.fell:
                 break
@@ -105,7 +77,10 @@ def _trial(cfg: RunConfig, seed: int, commands: Sequence[Sequence[float]], segme
             s.daemon.run(after_fall_s)
             contact = contact or next((m.t for m in s.truth.take() if m.base_contact), None)
         down = min(t for t in (s.daemon.stats.fall_time_s, contact) if t is not None) if fell else None
-        trip = shadow.trip if shadow.trip is not None and (down is None or shadow.trip[0] <= down) else None
+        shadow = s.daemon.shadow_trip
+        trip = None
+        if shadow is not None and (down is None or shadow[0] <= down):
+            trip = (shadow[0], shadow[1].rule, shadow[1].value, shadow[1].threshold, shadow[1].detail)
         return {"seed": seed, "fell": fell, "fall_t": s.daemon.stats.fall_time_s, "contact_t": contact,
                 "down_t": down, "trip": trip, "lead_s": (down - trip[0]) if fell and trip is not None else None}
 
