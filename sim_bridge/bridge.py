@@ -65,6 +65,7 @@ class MujocoBridge:
         self._opened = False
         self._active = False
         self.timed_out = False
+        self.diverged = ""
         base_geoms = set(built.base_geom_ids.tolist())
         self._foot_geom_index = {int(g): i for i, g in enumerate(built.foot_geom_ids)}
         self._foot_body_ids = self.model.geom_bodyid[built.foot_geom_ids].copy()
@@ -87,6 +88,7 @@ class MujocoBridge:
         self._last_cmd_time = -math.inf
         self._command_tick = -1
         self.timed_out = False
+        self.diverged = ""
         self._held_wrench[:] = 0.0
         self._attack_base[:] = 0.0
         self._attack_feet[:] = 0.0
@@ -119,11 +121,13 @@ class MujocoBridge:
     def advance_to(self, t: float) -> None:
         """Step physics until sim time reaches `t` (to within half a physics step)."""
         dt = self.model.opt.timestep
-        while self.data.time < t - 0.5 * dt:
+        while self.data.time < t - 0.5 * dt and not self.diverged:
             self.step()
 
     def step(self) -> None:
-        """One physics step with the PD law on the current command."""
+        """One physics step with the PD law on the current command (none once the simulation diverged)."""
+        if self.diverged:
+            return
         d, b = self.data, self.built
         q = d.qpos[b.qpos_adr]
         dq = d.qvel[b.dof_adr]
@@ -136,8 +140,21 @@ class MujocoBridge:
             self._tau = pd_torque(q, dq, cmd[0], cmd[1], cmd[2], cmd[3], cmd[4], b.effort_limit_nm)
         d.ctrl[b.actuator_ids] = self._tau
         self._compose_wrenches()
+        before, resets = d.time, self._instability_count()
         mujoco.mj_step(self.model, d)
+        if self._instability_count() > resets:
+            # MuJoCo reset the data after an instability (nan or huge accelerations): the robot it had is gone.
+            # Physics stops here, and every frame says so, rather than a robot reappearing at its spawn pose.
+            self.diverged = (f"the simulation diverged at t = {before:.3f} s (MuJoCo reset its state after an "
+                             "instability); physics stopped")
+            d.time = before
+            return
         self._steps += 1
+
+    def _instability_count(self) -> int:
+        w = self.data.warning
+        return sum(int(w[k].number) for k in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                              mujoco.mjtWarning.mjWARN_BADQPOS))
 
     # -- I/O -------------------------------------------------------------------------------
     def read(self) -> SensorFrame:
@@ -166,6 +183,8 @@ class MujocoBridge:
     @property
     def fault(self) -> str:
         """Why the bridge is not following commands ('' when it is, or before the first command)."""
+        if self.diverged:
+            return self.diverged
         if self.timed_out and self._command_tick >= 0:
             return (f"no joint command for {self.config.command_timeout_s * 1e3:.0f} ms: damping on its own "
                     f"(kd {self.config.timeout_damping_kd})")

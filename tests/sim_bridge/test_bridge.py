@@ -35,3 +35,19 @@ def test_without_commands_for_its_timeout_the_bridge_damps_and_says_so():
     bridge.write(stiff)                              # a command again: following it, no fault
     assert bridge.read().bridge_fault == "" and not bridge.timed_out
     bridge.close()
+
+
+def test_a_diverged_simulation_stops_and_says_so_instead_of_respawning_the_robot():
+    cfg = load_run_config(ROOT / "configs" / "a1_sim.toml")
+    bridge = make_mujoco_bridge(cfg, seed=0)
+    bridge.open()
+    bridge.activate()
+    bridge.advance_to(0.1)
+    bridge.apply_wrench(cfg.robot.model.base_link, np.array([0.0, 0.0, 1e12]), np.zeros(3))  # blows up
+    bridge.advance_to(0.5)
+    assert bridge.diverged and "diverged" in bridge.read().bridge_fault
+    t = bridge.time
+    assert 0.1 <= t < 0.5                    # stopped where it diverged, not reset to 0
+    bridge.advance_to(1.0)
+    assert bridge.time == t                  # and it stays stopped
+    bridge.close()
