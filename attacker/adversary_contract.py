@@ -9,6 +9,7 @@ Pure: reading and checking only; the network is loaded by `attacker.adversary`.
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from collections.abc import Mapping
@@ -18,8 +19,12 @@ from typing import Any
 
 import numpy as np
 
-from bus.errors import ConfigError, ContractError
-from bus.records import build, require
+from bus.errors import ContractError
+from bus.records import build_as, require, table
+
+# A bad contract is a ContractError to callers (the record builder's own is ConfigError).
+_build = functools.partial(build_as, ContractError)
+_section = functools.partial(table, error=ContractError)
 
 PER_JOINT, PER_OUTPUT = -1, -2
 # Observation vocabulary: name -> size (per joint of [adversary] joint_names, or per output).
@@ -113,19 +118,6 @@ class _GoldenSection:
         require(math.isfinite(self.atol) and self.atol > 0, "atol", "a finite number > 0", self.atol)
 
 
-def _build(cls: type, data: Any, where: str) -> Any:
-    try:
-        return build(cls, data, where)
-    except ConfigError as exc:  # the record builder speaks ConfigError; a bad contract is a ContractError
-        raise ContractError(str(exc)) from None
-
-
-def _section(doc: Mapping[str, Any], name: str, where: str) -> Mapping[str, Any]:
-    if name not in doc:
-        raise ContractError(f"{where}: missing required section [{name}]")
-    if not isinstance(doc[name], Mapping):
-        raise ContractError(f"{where} [{name}]: expected a table, got {doc[name]!r}")
-    return doc[name]
 
 
 def _numbers(value: Any, size: int, where: str) -> np.ndarray:

@@ -68,6 +68,23 @@ def _str(value: Any, where: str) -> str:
     return value
 
 
+def build_as(error: type[Exception], cls: type, data: Any, where: str) -> Any:
+    """`build`, raising `error` (e.g. ContractError for a policy or adversary contract) instead of ConfigError."""
+    try:
+        return build(cls, data, where)
+    except ConfigError as exc:
+        raise error(str(exc)) from None
+
+
+def table(doc: Mapping[str, Any], name: str, where: str, error: type[Exception] = ConfigError) -> Mapping[str, Any]:
+    """The TOML table `[name]` of `doc`, which must be there and be a table."""
+    if name not in doc:
+        raise error(f"{where}: missing required section [{name}]")
+    if not isinstance(doc[name], Mapping):
+        raise error(f"{where} [{name}]: expected a table, got {doc[name]!r}")
+    return doc[name]
+
+
 def require(ok: bool, field: str, expected: str, got: Any) -> None:
     """For `__post_init__` checks: `build` turns the ValueError into "<where>.<field>: expected …, got …"."""
     if not ok:

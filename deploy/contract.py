@@ -7,6 +7,7 @@ Every field is described in docs/policy-contract.md.
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -16,8 +17,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from bus.errors import ConfigError, ContractError
-from bus.records import build, require
+from bus.errors import ContractError
+from bus.records import build_as, require, table
+
+# A bad contract is a ContractError to callers (the record builder's own is ConfigError).
+_build = functools.partial(build_as, ContractError)
+_section = functools.partial(table, error=ContractError)
 
 Format = Literal["torchscript", "onnx"]
 HistoryLayout = Literal["frame_major", "term_major"]
@@ -156,20 +161,6 @@ def term_size(name: str, num_joints: int) -> int:
     return num_joints if size == PER_JOINT else size
 
 
-def _build(cls: type, data: Any, where: str) -> Any:
-    # The record builder speaks ConfigError; a bad contract is a ContractError to callers.
-    try:
-        return build(cls, data, where)
-    except ConfigError as exc:
-        raise ContractError(str(exc)) from None
-
-
-def _section(doc: Mapping[str, Any], name: str, where: str) -> Mapping[str, Any]:
-    if name not in doc:
-        raise ContractError(f"{where}: missing required section [{name}]")
-    if not isinstance(doc[name], Mapping):
-        raise ContractError(f"{where} [{name}]: expected a table, got {doc[name]!r}")
-    return doc[name]
 
 
 def _readonly(arr: np.ndarray) -> np.ndarray:
