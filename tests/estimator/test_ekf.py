@@ -76,7 +76,7 @@ def _slip(cfg, force_n=30.0):
         b.model.geom_friction[g] = 0.0
         b.model.geom_priority[g] = 2  # above the floor's, so this foot's friction (0) is the contact's
         p0 = b.data.geom_xpos[g].copy()
-        b.data.xfrc_applied[b.model.geom_bodyid[g], :3] = [0.0, force_n, 0.0]
+        b.apply_wrench(b.model.body(int(b.model.geom_bodyid[g])).name, np.array([0.0, force_n, 0.0]), np.zeros(3))
         est, truth = s.run(1.0)
         slid = np.linalg.norm(b.data.geom_xpos[g] - p0)
         err = np.array([np.abs(e.base_lin_vel_world - t.base_lin_vel_world) for e, t in zip(est, truth, strict=True)])
