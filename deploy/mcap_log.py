@@ -105,13 +105,18 @@ class McapFile:
             self._foxglove_tf(log_time_ns, payload)
         elif key == self._keys["sensors"]:
             self._foxglove_joints(log_time_ns, payload)
-        wall = time.monotonic()
         if self._flushed_log is None:
             self._flushed_log = log_time_ns
-        if (wall - self._flushed_wall >= self._flush_interval_s
-                or (log_time_ns - self._flushed_log) * 1e-9 >= self._flush_interval_s):
+        if (log_time_ns - self._flushed_log) * 1e-9 >= self._flush_interval_s:
             self.flush()
             self._flushed_log = log_time_ns
+        else:
+            self.flush_if_due()
+
+    def flush_if_due(self) -> None:
+        """Write the chunk in progress out if the last flush is `flush_interval_s` of wall time ago."""
+        if time.monotonic() - self._flushed_wall >= self._flush_interval_s:
+            self.flush()
 
     def flush(self) -> None:
         self._writer.flush()

@@ -45,8 +45,8 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
             while not stop.wait(0.1):
                 if duration_s is not None and time.monotonic() - t0 >= duration_s:
                     break
-                with lock:  # a quiet bus still gets its data to disk
-                    file.flush()
+                with lock:  # a quiet bus still gets its data to disk within the flush interval
+                    file.flush_if_due()
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: a clean end of the file
             pass
     finally:

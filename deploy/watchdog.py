@@ -179,20 +179,29 @@ class Watchdog:
         return None
 
     # -- motion ----------------------------------------------------------------------------
-    def check_motion(self, estimate, q: np.ndarray, tau: np.ndarray, *, joint_limits: bool) -> Trip | None:
+    def _attitude(self, estimate) -> list[Trip]:
+        """The tilt (or, below it, the predicted fall) and angular-rate rules that hold for this estimate."""
         c = self.config
+        trips = []
         tilt, rate = tilt_and_rate(estimate.base_quat, estimate.base_ang_vel_body)
-        if tilt >= self._tilt_rad:
-            return Trip("tilt", math.degrees(tilt), c.tilt_deg, f"tilt {math.degrees(tilt):.1f} deg")
         predicted = tilt + max(rate, 0.0) * c.fall_predict_horizon_s
-        if tilt >= self._predict_floor_rad and predicted >= self._predict_rad:
-            return Trip("fall_predict", math.degrees(predicted), c.fall_predict_tilt_deg,
-                        f"tilt {math.degrees(tilt):.1f} deg rising {math.degrees(rate):.0f} deg/s: "
-                        f"{math.degrees(predicted):.1f} deg in {c.fall_predict_horizon_s:.2f} s")
+        if tilt >= self._tilt_rad:
+            trips.append(Trip("tilt", math.degrees(tilt), c.tilt_deg, f"tilt {math.degrees(tilt):.1f} deg"))
+        elif tilt >= self._predict_floor_rad and predicted >= self._predict_rad:
+            trips.append(Trip("fall_predict", math.degrees(predicted), c.fall_predict_tilt_deg,
+                              f"tilt {math.degrees(tilt):.1f} deg rising {math.degrees(rate):.0f} deg/s: "
+                              f"{math.degrees(predicted):.1f} deg in {c.fall_predict_horizon_s:.2f} s"))
         w = estimate.base_ang_vel_body
         rate_norm = math.sqrt(float(w[0]) ** 2 + float(w[1]) ** 2 + float(w[2]) ** 2)
         if rate_norm >= c.ang_rate_rad_s:
-            return Trip("ang_rate", rate_norm, c.ang_rate_rad_s, f"base angular rate {rate_norm:.2f} rad/s")
+            trips.append(Trip("ang_rate", rate_norm, c.ang_rate_rad_s, f"base angular rate {rate_norm:.2f} rad/s"))
+        return trips
+
+    def check_motion(self, estimate, q: np.ndarray, tau: np.ndarray, *, joint_limits: bool) -> Trip | None:
+        c = self.config
+        attitude = self._attitude(estimate)
+        if attitude:
+            return attitude[0]
         if joint_limits:
             below, above = self.soft_lower - q, q - self.soft_upper
             worst = int(np.argmax(np.maximum(below, above)))
@@ -237,16 +246,8 @@ class Watchdog:
             if stale is not None:
                 reasons.append(f"stale_command: {stale.detail}")
         if estimate is not None:
-            c = self.config
-            tilt, rate = tilt_and_rate(estimate.base_quat, estimate.base_ang_vel_body)
-            if tilt >= self._tilt_rad:
-                reasons.append(f"tilt: {math.degrees(tilt):.1f} deg >= {c.tilt_deg} deg (set the robot upright)")
-            elif tilt >= self._predict_floor_rad and (
-                    tilt + max(rate, 0.0) * c.fall_predict_horizon_s >= self._predict_rad):
-                reasons.append(f"fall_predict: tilt {math.degrees(tilt):.1f} deg still rising")
-            rate_norm = float(np.linalg.norm(estimate.base_ang_vel_body))
-            if rate_norm >= c.ang_rate_rad_s:
-                reasons.append(f"ang_rate: {rate_norm:.2f} rad/s >= {c.ang_rate_rad_s} rad/s")
+            reasons += [f"{trip.rule}: {trip.detail} (limit {trip.threshold:g}; the robot must be upright and still)"
+                        for trip in self._attitude(estimate)]
         trip = self.check_heartbeat(heartbeat_age_s, operator)
         if trip is not None:
             reasons.append(f"heartbeat: {trip.detail}")
