@@ -84,7 +84,12 @@ def test_console_killed_or_frozen_damps_within_the_heartbeat_timeout_plus_one_ti
         wait_for(lambda: trips(events), 2, "a trip")
         (_, trip), = trips(events)
         assert trip.rule == "heartbeat" and "test-console" in trip.detail, trip
-        damped = next(t for t, c in commands if t > signalled and np.all(c.kp == 0))
+        # The trip event is published before that tick's command is written, so the damped
+        # command can reach the probe a moment after the event.
+        def damped_at():
+            return next((t for t, c in list(commands) if t > signalled and np.all(c.kp == 0)), None)
+        wait_for(lambda: damped_at() is not None, 1, "a damped joint command")
+        damped = damped_at()
         timeout = probe.cfg.robot.watchdog.heartbeat_timeout_s
         # The last heartbeat left before the signal; the bus adds about a millisecond each way.
         assert damped - signalled <= timeout + PERIOD + 0.01, damped - signalled
