@@ -54,6 +54,18 @@ class SensorFrame(Message):
 
 
 @dataclass(frozen=True, slots=True)
+class ImuSample(Message):
+    """One IMU reading from an external IMU driver, already in the base frame (docs/imu.md)."""
+
+    quat: Quat = field(metadata=_doc("orientation of the base in the world (z up), (w, x, y, z)"))
+    gyro: Vec3 = field(metadata=_doc("angular rate in the base frame, rad/s"))
+    accel: Vec3 = field(metadata=_doc("specific force in the base frame, m/s^2 (+9.81 z at rest)"))
+    source: str = field(metadata=_doc("the driver and its device, e.g. mip:/dev/ttyACM0"))
+    seq: int = field(metadata=_doc(
+        "increments by one per sample from the driver's start: a gap counts samples lost, a decrease a restart"))
+
+
+@dataclass(frozen=True, slots=True)
 class JointCommand(Message):
     """Joint-level PD targets: tau = kp (q_des - q) + kd (dq_des - dq) + tau_ff."""
 

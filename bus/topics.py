@@ -8,6 +8,7 @@ from bus.messages import (
     Event,
     GroundTruth,
     Heartbeat,
+    ImuSample,
     JointCommand,
     ModeRequest,
     OperatorRequest,
@@ -22,6 +23,7 @@ from bus.messages import (
 # Frozen registry: each topic has exactly one message type.
 TOPICS: dict[str, type] = {
     "sensors": SensorFrame,
+    "imu": ImuSample,
     "joint_command": JointCommand,
     "truth": GroundTruth,
     "state": StateEstimate,

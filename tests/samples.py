@@ -32,6 +32,8 @@ def sample_message(msg_type: type):
         m.SensorFrame: dict(imu_quat=quat, gyro=v3, accel=np.array([0, 0, 9.81]), joint_names=A1_JOINTS,
                             q=ramp.copy(), dq=ramp * 2, tau=ramp * 3, command_tick=41,
                                 bridge_fault=""),
+        m.ImuSample: dict(quat=np.array([0.9998, 0.0, 0.02, 0.0]), gyro=v3, accel=np.array([0.1, 0.0, 9.8]),
+                          source="mip:/dev/ttyACM0", seq=1234),
         m.JointCommand: dict(joint_names=A1_JOINTS, q_des=ramp, dq_des=ramp * 0, kp=np.full(n, 20.0),
                              kd=np.full(n, 0.5), tau_ff=ramp * 0),
         m.GroundTruth: dict(state, base_contact=False),

@@ -1,0 +1,38 @@
+"""`locokit imu-driver`: a serial MIP IMU published as ImuSample on locokit/<robot_id>/imu."""
+
+from __future__ import annotations
+
+import argparse
+
+from deploy.commands import add_config_argument
+from deploy.imu_driver import driver_settings, run_imu_driver
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="locokit imu-driver",
+        description="Read a MicroStrain MIP IMU (3DM-GX5 / CV7 class) on a serial port and publish each reading, "
+        "converted to the base frame by the config's mounting, as ImuSample on locokit/<robot_id>/imu over Zenoh. "
+        "The IMU table is the run config's [imu] (or [can.imu]); the session is [bus.imu_driver], else a peer "
+        "that connects to the daemon. A hardware bridge reads it with [imu] source = \"bus\". See docs/imu.md; "
+        "`python -m hw_bridge.imu_emulated --pty` is a device to try it on.",
+    )
+    add_config_argument(p)
+    p.add_argument("--port", help="serial device or pyserial URL (default: [imu].port)")
+    p.add_argument("--baud", type=int, help="baud rate (default: [imu].baud)")
+    p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    robot_id, cfg, session = driver_settings(args.config, port=args.port, baud=args.baud)
+    from bus.zenoh_transport import ZenohTransport
+
+    with ZenohTransport(session) as transport:
+        r = run_imu_driver(cfg, transport, robot_id, duration_s=args.duration)
+    s = r["stats"]
+    print(f"locokit imu-driver: {r['published']} samples to {r['key']} in {r['duration_s']:.1f} s; "
+          f"checksum errors {s['checksum_errors']}, malformed {s['malformed']}, bytes skipped "
+          f"{s['discarded_bytes']}, port errors {s['io_errors']}")
+    return 0

@@ -1,0 +1,114 @@
+"""What every IMU source shares: the newest sample behind a lock, its age, the counters, quaternion maths.
+
+An IMU source (the `ImuSource` protocol of hw_bridge/imu_source.py) answers `latest()` with
+`(t, quat_wxyz, gyro, accel)` or None, and `close()`. `t` is the receiver's monotonic clock when
+the sample arrived; quaternions are (w, x, y, z), the base's orientation in the world (z up);
+gyro in rad/s and accel (specific force, +9.81 z at rest) in m/s² in the base frame
+(x forward, y left, z up). docs/imu.md.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+Reading = tuple[float, np.ndarray, np.ndarray, np.ndarray]
+STANDARD_GRAVITY = 9.80665  # m/s² per g, as the MIP DCP scales accelerations
+
+
+@dataclass(frozen=True, slots=True)
+class ImuStats:
+    """Counters of one IMU source since it started (zeros where a source has no such thing)."""
+
+    source: str              # what it reads: "bus:locokit/a1/imu", "mip:/dev/ttyACM0"
+    received: int            # samples accepted
+    malformed: int           # samples or packets refused: undecodable, bad field layout, not a rotation
+    checksum_errors: int     # wire packets whose checksum failed (serial only)
+    discarded_bytes: int     # bytes skipped while looking for a packet start (serial only)
+    lost: int                # samples missing from the sender's sequence (bus only)
+    nonfinite: int           # samples with a NaN or infinite value (passed on: the watchdog trips on them)
+    io_errors: int           # failures of the port itself (serial only; it is reopened)
+    age_s: float             # since the newest sample arrived (inf: none yet)
+    stale: bool              # age_s above the source's stale timeout
+    last_error: str          # the newest refusal's reason ('' none)
+
+
+class LatestImu:
+    """The newest reading, thread-safe: the receiving thread puts, the bridge's tick gets."""
+
+    def __init__(self, stale_timeout_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if not (math.isfinite(stale_timeout_s) and stale_timeout_s > 0):
+            raise ValueError(f"stale_timeout_s: expected a finite value > 0 s, got {stale_timeout_s!r}")
+        self.stale_timeout_s = stale_timeout_s
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._reading: Reading | None = None
+
+    def put(self, reading: Reading) -> None:
+        with self._lock:
+            self._reading = reading
+
+    def get(self) -> Reading | None:
+        with self._lock:
+            return self._reading
+
+    def age_s(self, now: float | None = None) -> float:
+        reading = self.get()
+        if reading is None:
+            return math.inf
+        return (self.clock() if now is None else now) - reading[0]
+
+    def is_stale(self, now: float | None = None) -> bool:
+        return self.age_s(now) > self.stale_timeout_s
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of (w, x, y, z) quaternions."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
+
+
+def quat_conjugate(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """Rotation matrix of a unit (w, x, y, z) quaternion: v_out = R v_in for v_out = q v_in q*."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quat(r: np.ndarray) -> np.ndarray:
+    """The unit (w, x, y, z) quaternion of a proper rotation matrix, w >= 0 (Shepperd's method)."""
+    r = np.asarray(r, dtype=np.float64)
+    trace = np.trace(r)
+    if trace > 0:
+        s = 2.0 * math.sqrt(1.0 + trace)
+        q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+    q = np.array(q)
+    q /= np.linalg.norm(q)
+    return q if q[0] >= 0 else -q
