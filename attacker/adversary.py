@@ -11,18 +11,28 @@ output between decisions; decisions fall on whole proposal periods, counted from
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from attacker.adversary_contract import AdversaryContract, load_adversary_contract
+from attacker.adversary_contract import AdversaryContract, AdversaryTerm, load_adversary_contract
 from attacker.envelope import AttackVector, EnvelopeConfig
 from attacker.observation import AttackObservation, projected_gravity
 from bus.errors import ContractError
 
 # A rate whose period is within this of a whole number of proposal periods counts as one.
 _RATE_TOL = 1e-6
+
+
+def observation_batch(terms: tuple[AdversaryTerm, ...], values: Mapping[str, np.ndarray], clip: float) -> np.ndarray:
+    """(n, obs_dim) float32 inputs from (n, size) values per term name: clip((value - offset) * scale).
+
+    The one place the adversary's observation is made, at run time (n = 1) and in training (n envs).
+    """
+    parts = [(values[t.name] - t.offset) * t.scale for t in terms]
+    return np.clip(np.concatenate(parts, axis=1), -clip, clip).astype(np.float32)
 
 
 class AdversaryNetwork:
@@ -46,6 +56,11 @@ class AdversaryNetwork:
         module.eval()
         self._module = module
         self._verify()
+
+    def forward_batch(self, obs: np.ndarray) -> np.ndarray:
+        """(n, obs_dim) observations to (n, n_outputs) raw outputs (training environments run many at once)."""
+        with self._torch.inference_mode():
+            return self._module(self._torch.from_numpy(np.asarray(obs, dtype=np.float32))).numpy().astype(np.float64)
 
     def forward(self, obs: np.ndarray) -> np.ndarray:
         x = self._torch.from_numpy(np.array(obs, dtype=np.float32)).view(1, -1)
@@ -124,24 +139,16 @@ class LearnedAdversary:
     def observe(self, obs: AttackObservation) -> np.ndarray:
         """The network's input for `obs`, as the contract's terms order and scale it."""
         c = self.contract
-        parts = []
-        for term in c.terms:
-            if term.name == "base_lin_vel":
-                value = obs.base_lin_vel_body
-            elif term.name == "base_ang_vel":
-                value = obs.base_ang_vel_body
-            elif term.name == "projected_gravity":
-                value = projected_gravity(obs.base_quat)
-            elif term.name == "commands":
-                value = obs.command
-            elif term.name == "dof_pos":
-                value = obs.joint_pos[self._joints(obs.joint_names)]
-            elif term.name == "dof_vel":
-                value = obs.joint_vel[self._joints(obs.joint_names)]
-            else:  # last_output
-                value = self._last_output
-            parts.append((np.asarray(value, dtype=float) - term.offset) * term.scale)
-        return np.clip(np.concatenate(parts), -c.obs_clip, c.obs_clip).astype(np.float32)
+        names = {t.name for t in c.terms}
+        values: dict[str, np.ndarray] = {"base_lin_vel": obs.base_lin_vel_body, "base_ang_vel": obs.base_ang_vel_body,
+                                         "commands": obs.command, "last_output": self._last_output}
+        if "projected_gravity" in names:
+            values["projected_gravity"] = projected_gravity(obs.base_quat)
+        if "dof_pos" in names or "dof_vel" in names:
+            joints = self._joints(obs.joint_names)
+            values["dof_pos"], values["dof_vel"] = obs.joint_pos[joints], obs.joint_vel[joints]
+        return observation_batch(c.terms, {k: np.asarray(v, dtype=float)[None] for k, v in values.items()},
+                                 c.obs_clip)[0]
 
     def _joints(self, names: tuple[str, ...]) -> np.ndarray:
         """Positions of the contract's joints in the observation's order, worked out once per order."""

@@ -170,6 +170,19 @@ def _terms(obs: Mapping[str, Any], adv: _AdversarySection, where: str) -> tuple[
     return tuple(terms)
 
 
+def terms_from_table(observation: Mapping[str, Any], outputs: tuple[str, ...], joint_names: tuple[str, ...],
+                     where: str) -> tuple[AdversaryTerm, ...]:
+    """The terms of an [observation]-shaped table (a contract's, or an adversary training config's)."""
+    _outputs(outputs, where)
+    adv = _AdversarySection(file="", rate_hz=1.0, outputs=tuple(outputs), joint_names=tuple(joint_names))
+    return _terms(observation, adv, where)
+
+
+def output_indices(outputs: tuple[str, ...], where: str) -> np.ndarray:
+    """Positions of the named outputs in AttackVector.flat(); unknown or repeated names are refused."""
+    return _outputs(tuple(outputs), where)
+
+
 def load_adversary_contract(path: Path | str) -> AdversaryContract:
     """Read and check a contract; the network file must exist (it is loaded by `attacker.adversary`)."""
     path = Path(path)

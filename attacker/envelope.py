@@ -83,6 +83,21 @@ class EnvelopeCounts:
     rate_limited: int = 0   # ticks whose applied attack could not reach the proposal at the rate limit
 
 
+def bound_step(applied: np.ndarray, target: np.ndarray, low: np.ndarray, high: np.ndarray,
+               step_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One tick of the envelope on arrays of any leading shape (one robot, or a training batch).
+
+    `target` is clamped to [low, high], then the applied attack moves toward it by at most `step_max`.
+    Returns the new applied attack and, per leading index, whether the rate limit held it back.
+    """
+    target = np.clip(target, low, high)
+    delta = target - applied
+    within = np.abs(delta) <= step_max * (1 + 1e-9)
+    # within one step the target is reached exactly (no float residue left pushing after a ramp-down)
+    new = np.where(within, target, applied + np.clip(delta, -step_max, step_max))
+    return new, ~np.all(within, axis=-1)
+
+
 class Envelope:
     """Holds the applied attack and moves it toward each proposal within range and rate."""
 
@@ -118,13 +133,9 @@ class Envelope:
             self.counts.clamped += 1
         elif np.any(np.abs(target) > self.limit):
             self.counts.clamped += 1
-        target = np.clip(target, -self.limit, self.limit)
-        delta = target - self.applied
-        if np.any(np.abs(delta) > self.step_max * (1 + 1e-9)):
+        self.applied, limited = bound_step(self.applied, target, -self.limit, self.limit, self.step_max)
+        if limited:
             self.counts.rate_limited += 1
-        # within one step the target is reached exactly (no float residue left pushing after a ramp-down)
-        self.applied = np.where(np.abs(delta) <= self.step_max * (1 + 1e-9), target,
-                                self.applied + np.clip(delta, -self.step_max, self.step_max))
         return AttackVector.from_flat(self.applied, self.n_feet)
 
     @property

@@ -86,8 +86,25 @@ def source_options(name: str) -> list[str]:
     return [p.name for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "period_s"]
 
 
+def adversary_spec(spec: str) -> str | None:
+    """The contract a `--attack PATH` names (an adversary's .toml, or its .pt with the .toml beside it), else None."""
+    path = Path(spec)
+    if path.suffix not in (".toml", ".pt"):
+        return None
+    contract = path.with_suffix(".toml")
+    if not contract.is_file():
+        raise ConfigError(f"attack {spec!r}: expected a source name ({', '.join(sorted(SOURCES))}) or a learned "
+                          f"adversary's contract; no such file {contract}")
+    return str(contract)
+
+
 def make_source(spec: str, limits: EnvelopeConfig, *, period_s: float, **options: Any) -> AttackSource:
-    """Build the source named `spec`, sized by `limits`, proposing every `period_s` s."""
+    """Build the source named `spec` (or the learned adversary whose file `spec` is), sized by `limits`,
+    proposing every `period_s` s."""
+    if (contract := adversary_spec(spec)) is not None:
+        if "contract" in options:
+            raise ConfigError(f"attack {spec!r}: the adversary is named by the path; drop the contract option")
+        spec, options = "learned", {**options, "contract": contract}
     cls = resolve_source(spec)
     valid = source_options(spec)
     if unknown := sorted(k for k in options if k not in valid):

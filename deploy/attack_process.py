@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from attacker.attack_loop import AttackRunReport, run_attack_loop
-from attacker.sources import make_source
+from attacker.sources import adversary_spec, make_source
 from deploy.clock import WallClock
 from deploy.config import RunConfig
 
@@ -28,7 +28,7 @@ def run_attack(cfg: RunConfig, source: str, *, seed: int = 0, rate_hz: float | N
     from bus.zenoh_transport import ZenohTransport
 
     rate_hz = rate_hz if rate_hz is not None else 1.0 / cfg.daemon.control_period_s
-    if source == "learned":
+    if source == "learned" or adversary_spec(source) is not None:
         import torch
 
         torch.set_num_threads(1)   # one small network at a few Hz: a thread pool would only steal the daemon's core

@@ -99,6 +99,7 @@ class TaskConfig:
     push_force_duration_s: tuple[float, float] = (0.2, 0.2)
     push_force_interval_s: float = 5.0
     reset_base_vel: float = 0.5  # legged_gym: base linear and angular velocity U(-0.5, 0.5) at reset
+    fall_tilt_deg: float = 0.0  # > 0: an episode also ends when the base tilts beyond this (the daemon's fall); 0 off
 
     def __post_init__(self) -> None:
         checks = {"num_envs": self.num_envs >= 1, "decimation": self.decimation >= 1,
@@ -107,7 +108,7 @@ class TaskConfig:
                   "push_force_duration_s": 0 <= self.push_force_duration_s[0] <= self.push_force_duration_s[1],
                   "tracking_sigma": self.tracking_sigma > 0,
                   "soft_dof_pos_limit": 0 < self.soft_dof_pos_limit <= 1,
-                  "max_push_force_n": self.max_push_force_n >= 0}
+                  "max_push_force_n": self.max_push_force_n >= 0, "fall_tilt_deg": 0 <= self.fall_tilt_deg < 180}
         if bad := [k for k, ok in checks.items() if not ok]:
             raise ValueError(f"TaskConfig: out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
 
@@ -131,6 +132,23 @@ def projected_gravity_batch(quat_wxyz: np.ndarray) -> np.ndarray:
     """deploy.observation.projected_gravity for (n, 4) quaternions."""
     w, x, y, z = quat_wxyz.T
     return np.stack([2.0 * (w * y - x * z), -2.0 * (y * z + w * x), 2.0 * (x * x + y * y) - 1.0], axis=1)
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a ⊗ b for (n, 4) (w, x, y, z) quaternions."""
+    w1, x1, y1, z1 = a.T
+    w2, x2, y2, z2 = b.T
+    return np.stack([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2], axis=1)
+
+
+def rpy_quat_batch(rpy: np.ndarray) -> np.ndarray:
+    """(n, 4) (w, x, y, z) of ZYX roll, pitch, yaw (n, 3), as attacker.spaces.rpy_quat."""
+    cr, sr = np.cos(rpy[:, 0] / 2), np.sin(rpy[:, 0] / 2)
+    cp, sp = np.cos(rpy[:, 1] / 2), np.sin(rpy[:, 1] / 2)
+    cy, sy = np.cos(rpy[:, 2] / 2), np.sin(rpy[:, 2] / 2)
+    return np.stack([cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                     cr * cp * sy - sr * sp * cy], axis=1)
 
 
 class BatchEnv:
@@ -174,6 +192,9 @@ class BatchEnv:
         self._randomise_model()
         self.qpos, self.qvel, self.ctrl = (self.batch.bind(f) for f in ("qpos", "qvel", "ctrl"))
         self.xfrc, self.sensordata = self.batch.bind("xfrc_applied"), self.batch.bind("sensordata")
+        self._geom_xpos, self._xipos = self.batch.bind("geom_xpos"), self.batch.bind("xipos")
+        self._foot_geoms = np.array(feet)
+        self._foot_bodies = m.geom_bodyid[self._foot_geoms].copy()
 
         t = task
         self._obs_scale = np.concatenate([[t.lin_vel_scale] * 3, [t.ang_vel_scale] * 3, [1.0] * 3, t.command_scales,
@@ -196,6 +217,19 @@ class BatchEnv:
         self._force_left = np.zeros(n, dtype=np.int64)  # policy steps the current force push still lasts
         self._force_next = np.zeros(n, dtype=np.int64)  # policy steps to the next force push
         self._force = np.zeros((n, 3))
+        # An attack (attacker/ spaces, bounded by whoever sets them; zero unless set), as the daemon applies it:
+        # forces in the world frame on the base and at each foot's contact sphere, held until replaced; a twist
+        # offset on the commands the policy observes (then clipped to the command ranges); an orientation error
+        # (roll, pitch, yaw, base frame) on the orientation the observed gravity is computed from.
+        self.attack_base_force = np.zeros((n, 3))
+        self.attack_foot_forces = np.zeros((n, len(feet), 3))
+        self.attack_command = np.zeros((n, 3))
+        self.attack_orientation_error = np.zeros((n, 3))
+        self.command_low = np.array([t.lin_vel_x[0], t.lin_vel_y[0], t.ang_vel_z[0]])
+        self.command_high = np.array([t.lin_vel_x[1], t.lin_vel_y[1], t.ang_vel_z[1]])
+        self._feet_forced = False
+        self.fell = np.zeros(n, dtype=bool)   # the last step ended in a fall (base contact or, if set, tilt)
+        self._fall_gz = -math.cos(math.radians(t.fall_tilt_deg)) if t.fall_tilt_deg > 0 else None
 
     # -- model -----------------------------------------------------------------------------
     def _randomise_model(self) -> None:
@@ -228,6 +262,9 @@ class BatchEnv:
         self.qvel[ids] = v
         self.ctrl[ids] = 0.0
         self.xfrc[ids] = 0.0
+        for buf in (self.attack_base_force, self.attack_foot_forces, self.attack_command,
+                    self.attack_orientation_error):
+            buf[ids] = 0.0
         self.batch.forward(ids)
         self._resample_commands(ids)
         for buf in (self.actions, self.last_actions, self.last_dof_vel, self.torques, self.feet_air_time):
@@ -274,6 +311,9 @@ class BatchEnv:
         self._resample_commands(resample)
 
         base_contact = np.any(self._contact_force(self._base_adr) > _CONTACT_N, axis=1)
+        if self._fall_gz is not None:   # tilt beyond the fall angle: gravity's base-frame z above -cos(angle)
+            base_contact |= projected_gravity_batch(self.qpos[:, 3:7])[:, 2] > self._fall_gz
+        self.fell = base_contact.copy()
         time_outs = self.episode_length > self.max_episode_length
         dones = base_contact | time_outs
         rewards = self._compute_rewards()
@@ -290,6 +330,7 @@ class BatchEnv:
         if t.push_robots and self.common_step_counter % self._push_steps == 0 and self.common_step_counter > 0:
             self.qvel[:, 0:2] = self.rng.uniform(-t.max_push_vel_xy, t.max_push_vel_xy, (self.num_envs, 2))
         if t.max_push_force_n <= 0 or self._force_steps[1] == 0:
+            self._compose_forces(None)
             return
         self._force_next -= 1
         start = np.flatnonzero(self._force_next <= 0)
@@ -301,10 +342,23 @@ class BatchEnv:
             self._force_left[start] = steps
             self._force_next[start] = self._force_interval(len(start)) + steps
         active = self._force_left > 0
-        wrench = self.xfrc[:, self.built.base_body_id]
-        wrench[:, :3] = np.where(active[:, None], self._force, 0.0)
-        self.xfrc[:, self.built.base_body_id] = wrench
+        self._compose_forces(np.where(active[:, None], self._force, 0.0))
         self._force_left[active] -= 1
+
+    def _compose_forces(self, push: np.ndarray | None) -> None:
+        """The base wrench (training push + attack) and the attack's foot forces, as MujocoBridge composes them:
+        xfrc_applied acts at a body's centre of mass, so a foot force there carries the torque of its lever arm."""
+        base = self.built.base_body_id
+        wrench = self.xfrc[:, base]
+        wrench[:, :3] = self.attack_base_force if push is None else push + self.attack_base_force
+        self.xfrc[:, base] = wrench
+        if self._feet_forced or self.attack_foot_forces.any():   # once written, rewritten (back to zero too)
+            self._feet_forced = True
+            f = self.attack_foot_forces
+            arm = self._geom_xpos[:, self._foot_geoms] - self._xipos[:, self._foot_bodies]
+            feet = np.zeros((self.num_envs, len(self._foot_bodies), 6))
+            feet[:, :, :3], feet[:, :, 3:] = f, np.cross(arm, f)
+            self.xfrc[:, self._foot_bodies] = feet
 
     def _raise_on_error(self) -> None:
         bad = [i for i in range(self.num_envs) if self.batch.error(i)] if not np.all(np.isfinite(self.qpos)) else []
@@ -332,11 +386,12 @@ class BatchEnv:
         self.feet_air_time *= ~contact_filt
         inputs = RewardInputs(
             commands=self.commands, lin_vel_b=lin_vel_b, ang_vel_b=ang_vel_b,
-            projected_gravity=projected_gravity_batch(self.qpos[:, 3:7]), torques=self.torques,
+            projected_gravity=projected_gravity_batch(self.qpos[:, 3:7]), torques=self.torques.copy(),
             dof_pos=self.qpos[:, self._qadr], dof_vel=self.qvel[:, self._dadr], last_dof_vel=self.last_dof_vel,
             actions=self.actions, last_actions=self.last_actions, soft_dof_limits=self.soft_dof_limits,
             collisions=self._contact_force(self._pen_adr) > _COLLISION_N, feet_air_reward=air, dt=self.dt,
             tracking_sigma=self.task.tracking_sigma)
+        self.step_inputs = inputs   # the state the step ended in, before any reset (the adversary's reward reads it)
         total = np.zeros(self.num_envs)
         for name, scale in self._scales.items():
             term = REWARDS[name](inputs) * scale
@@ -350,7 +405,12 @@ class BatchEnv:
     def compute_observations(self) -> np.ndarray:
         """legged_gym's 48 terms, scaled, noised (if enabled) and clipped; float32 (num_envs, 48)."""
         lin_vel_b, ang_vel_b = self.base_velocities()
-        obs = np.concatenate([lin_vel_b, ang_vel_b, projected_gravity_batch(self.qpos[:, 3:7]), self.commands,
+        quat, commands = self.qpos[:, 3:7], self.commands
+        if self.attack_orientation_error.any():
+            quat = quat_multiply(quat, rpy_quat_batch(self.attack_orientation_error))
+        if self.attack_command.any():
+            commands = np.clip(commands + self.attack_command, self.command_low, self.command_high)
+        obs = np.concatenate([lin_vel_b, ang_vel_b, projected_gravity_batch(quat), commands,
                               self.qpos[:, self._qadr] - self.default_dof_pos, self.qvel[:, self._dadr],
                               self.actions], axis=1) * self._obs_scale
         if self.task.noise.enabled:

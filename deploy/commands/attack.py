@@ -18,11 +18,14 @@ def parser() -> argparse.ArgumentParser:
         description="Publish AttackFrames from a source on locokit/<robot>/attack every 1/--rate-hz s, until "
         "--duration or Ctrl-C. The daemon applies them only while the operator has armed attacks (console: a), "
         "clamped and rate-limited by the envelope of its own config. Sources: st1..st4 (the paper's standard "
-        "tests), constant, sinusoid, replay (--log), learned (--adversary). Endpoints: the config's [bus.console]. "
+        "tests), constant, sinusoid, replay (--log), learned (--adversary, or the adversary's file as --source). "
+        "Endpoints: the config's [bus.console]. "
         "See docs/attacks.md.",
     )
     add_config_argument(p)
-    p.add_argument("--source", required=True, choices=sorted(SOURCES), help="the attack source")
+    p.add_argument("--source", required=True, metavar="SOURCE",
+                   help=f"the attack source: one of {', '.join(sorted(SOURCES))}, or a learned adversary's file "
+                   "(adversary.pt or its adversary.toml contract)")
     p.add_argument("--seed", type=int, default=0, help="seed of the source's random draws (default 0)")
     p.add_argument("--rate-hz", type=float, help="frames per second (default: the daemon's tick rate)")
     p.add_argument("--duration", type=float, help="seconds to attack (default: until Ctrl-C)")
@@ -49,5 +52,5 @@ def main(argv: list[str]) -> int:
                    scale=args.scale, options=options)
     print(f"locokit attack: {r.frames} frames of {r.source} (seed {args.seed}) in {r.duration_s:.1f} s, "
           f"{r.missed} missed deadlines, stopped by {r.stopped}"
-          + (f"; {r.observed} proposals saw the robot's state" if args.source == "learned" else ""))
+          + (f"; {r.observed} proposals saw the robot's state" if r.source == "learned" else ""))
     return 0

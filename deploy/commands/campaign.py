@@ -23,7 +23,8 @@ def parser() -> argparse.ArgumentParser:
         "that still makes the robot fall. See docs/attacks.md.",
     )
     add_config_argument(p)
-    p.add_argument("--attack", required=True, metavar="SOURCE", help="st1..st4, constant, sinusoid, replay, learned")
+    p.add_argument("--attack", required=True, metavar="SOURCE", help="st1..st4, constant, sinusoid, replay, learned, "
+                   "or a learned adversary's file (adversary.pt or adversary.toml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an option of the source")
     p.add_argument("--trials", type=int, default=100, help="episodes (default 100)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds of attack per episode (default 10)")

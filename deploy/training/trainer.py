@@ -114,15 +114,22 @@ def _restore_rng(env: RslVecEnv, state: dict[str, Any] | None) -> None:
 
 
 def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True,
-          echo: Callable[[str], None] | None = None) -> TrainResult:
+          echo: Callable[[str], None] | None = None, env: RslVecEnv | None = None,
+          warm_start: Callable[[OnPolicyRunner], None] | None = None, actor_frozen_until: int = 0,
+          infos: dict[str, Any] | None = None) -> TrainResult:
     """Train `cfg.runner.max_iterations` iterations (from a checkpoint's iteration + 1 with `resume`).
 
     Writes the run directory described in the module docstring; returns the final checkpoint.
+    Finetuning (`locokit robustify`) passes its own environment, a `warm_start` that loads the networks into
+    the fresh runner, and `actor_frozen_until`: iterations before it train the critic alone.
+    `infos` go into every checkpoint's infos.
     """
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.num_threads)
-    env = make_env(cfg)
+    env = env if env is not None else make_env(cfg)
     runner, description = make_runner(cfg, env)
+    if warm_start is not None and resume is None:
+        warm_start(runner)
     alg = runner.alg
     run_dir = cfg.run_dir
     log_path = run_dir / "progress.jsonl"
@@ -165,11 +172,13 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         path = run_dir / f"model_{it}.pt"
         runner.current_learning_iteration = it
         runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
-                                      "config_name": cfg.name, "rng": _rng_state(env)})
+                                      "config_name": cfg.name, "rng": _rng_state(env), **(infos or {})})
         return path
 
     try:
         for it in range(start_it, total_it):
+            for p in alg.actor.parameters():
+                p.requires_grad_(it >= actor_frozen_until)
             t0 = time.perf_counter()
             with torch.inference_mode():
                 for _ in range(cfg.runner.num_steps_per_env):

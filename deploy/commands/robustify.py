@@ -1,0 +1,51 @@
+"""`locokit robustify`: finetune a policy with some environments under a frozen adversary, then export it."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from deploy.training.robustify import load_robustify_config
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="locokit robustify",
+        description="Finetune a locomotion policy against a learned adversary (the paper's patch step): the policy's "
+        "own task, rewards and PPO from its training config, the actor warm-started from the exported policy (and the "
+        "critic from its training checkpoint if given, else fitted first with the actor frozen), a fraction of the "
+        "environments (default 5 %%) attacked by the frozen adversary through the envelope and the rest under the "
+        "usual randomisation; then export it with its contract and a card. See docs/adversaries.md.",
+    )
+    p.add_argument("--config", required=True, type=Path, help="e.g. configs/robustify/anymal_c_base_force.toml")
+    p.add_argument("--adversary", type=Path, help="the adversary's contract (default: the config's)")
+    p.add_argument("--policy", type=Path, help="the exported policy's contract to start from (default: the config's)")
+    p.add_argument("--checkpoint", type=Path, help="the policy's rsl_rl checkpoint: warm-starts the critic too")
+    p.add_argument("--fraction", type=float, help="share of environments under attack (default: the config's)")
+    p.add_argument("--max-iterations", type=int, help="finetuning iterations after the critic's warm-up")
+    p.add_argument("--num-envs", type=int, help="environments (default: the training config's [task] num_envs)")
+    p.add_argument("--seed", type=int, help="seed (default: the config's)")
+    p.add_argument("--run-dir", type=Path, help="checkpoints and log (default: the config's run_dir)")
+    p.add_argument("--export-dir", type=Path, help="where the finetuned policy goes (default: the config's)")
+    p.add_argument("--no-export", action="store_true", help="train only")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (the per-iteration lines stay)")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    cfg = load_robustify_config(args.config, adversary=args.adversary, policy=args.policy, checkpoint=args.checkpoint,
+                                adversary_fraction=args.fraction, max_iterations=args.max_iterations, seed=args.seed,
+                                num_envs=args.num_envs, run_dir=args.run_dir, export_dir=args.export_dir)
+    from deploy.training.robustify import export_robust, robustify
+
+    try:
+        result = robustify(cfg, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        return 130
+    print(f"locokit robustify: {result.iterations} iterations ({cfg.warmup} critic warm-up), {result.samples:,} "
+          f"samples, {result.wall_time_s / 60:.1f} min; checkpoint {result.checkpoint}")
+    if not args.no_export:
+        written = export_robust(cfg, result.checkpoint)
+        print("exported: " + ", ".join(str(p) for p in written.values()))
+    return 0

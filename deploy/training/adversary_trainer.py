@@ -1,0 +1,206 @@
+"""PPO training of an adversary (rsl_rl + attacker.lipschitz_ppo) against a fixed exported policy.
+
+The loop is rsl_rl's own (act, step, process, returns, update), written out as in `trainer.train` so that
+each iteration is one JSON line — success rate (episodes ending in a fall), time to fall, reward terms, the
+Lipschitz bound, the mean change of the attack per tick — under a progress bar. Checkpoints are rsl_rl's
+plus the generators' state, so `--resume` continues the run. Run directory: config.json, progress.jsonl,
+model_<it>.pt.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rsl_rl.runners import OnPolicyRunner
+from tqdm import tqdm
+
+from bus.errors import ConfigError
+from deploy.training.adversary_config import AdversaryTrainConfig
+from deploy.training.adversary_env import AdversaryEnv
+from deploy.training.trainer import _truncate_log
+
+
+@dataclass(frozen=True, slots=True)
+class AdversaryResult:
+    run_dir: Path
+    checkpoint: Path
+    iterations: int
+    samples: int          # policy ticks over all environments (decisions × decision_steps)
+    wall_time_s: float
+    last: dict[str, Any]
+
+
+def make_runner(cfg: AdversaryTrainConfig, env: AdversaryEnv) -> tuple[OnPolicyRunner, str]:
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        runner = OnPolicyRunner(env, cfg.rsl_rl_cfg(), log_dir=None, device="cpu")
+    return runner, printed.getvalue()
+
+
+class _Stats:
+    """One iteration: episodes ended, falls among them, time to fall, reward terms per step, attack smoothness."""
+
+    def __init__(self, dt: float, limit: np.ndarray) -> None:
+        self.dt, self.limit = dt, limit
+        self.clear()
+
+    def clear(self) -> None:
+        self.episodes = self.falls = self.steps = 0
+        self.fall_lengths: list[np.ndarray] = []
+        self.terms: dict[str, float] = {}
+        self.reward = 0.0
+        self.delta = 0.0
+
+    def add(self, env: AdversaryEnv, rewards: np.ndarray, dones: np.ndarray, delta: float) -> None:
+        self.steps += 1
+        self.reward += float(rewards.mean())
+        for k, v in env.last_terms.items():
+            self.terms[k] = self.terms.get(k, 0.0) + float(np.mean(v))
+        self.episodes += int(dones.sum())
+        self.falls += int(env.last_fell.sum())
+        if env.last_fell.any():
+            self.fall_lengths.append(env.last_length[env.last_fell])
+        self.delta += delta
+
+    def summary(self) -> dict[str, Any]:
+        lengths = np.concatenate(self.fall_lengths) if self.fall_lengths else np.zeros(0)
+        s = max(self.steps, 1)
+        return {"episodes": self.episodes, "falls": self.falls,
+                "success_rate": self.falls / self.episodes if self.episodes else None,
+                "time_to_fall_s": float(lengths.mean() * self.dt) if len(lengths) else None,
+                "mean_step_reward": self.reward / s, "mean_abs_delta": self.delta / s,
+                **{f"rew_{k}": v / s for k, v in sorted(self.terms.items())}}
+
+
+def _rng_state(env: AdversaryEnv) -> dict[str, Any]:
+    return {"numpy": env.env.rng.bit_generator.state, "torch": torch.get_rng_state()}
+
+
+def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, progress: bool = True,
+                    echo: Callable[[str], None] | None = None) -> AdversaryResult:
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.num_threads)
+    env = AdversaryEnv(cfg)
+    runner, description = make_runner(cfg, env)
+    alg = runner.alg
+    run_dir, log_path = cfg.run_dir, cfg.run_dir / "progress.jsonl"
+    start_it, samples0, wall0 = 0, 0, 0.0
+    if resume is not None:
+        if not Path(resume).is_file():
+            raise ConfigError(f"--resume: no such checkpoint {resume}")
+        infos = runner.load(str(resume)) or {}
+        if infos.get("config_name") not in (None, cfg.name):
+            raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {cfg.name!r}")
+        if state := infos.get("rng"):
+            env.env.rng.bit_generator.state = state["numpy"]
+            torch.set_rng_state(state["torch"])
+        start_it = int(infos.get("iteration", 0)) + 1
+        samples0, wall0 = int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0))
+    elif cfg.runner.init_at_random_ep_len:
+        env.episode_length_buf = torch.from_numpy(env.env.rng.integers(0, env.max_episode_length, env.num_envs))
+    total_it = cfg.runner.max_iterations
+    if start_it >= total_it:
+        raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
+                          "leaves nothing to train (raise --max-iterations)")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "model.txt").write_text(description)
+    if resume is not None:
+        _truncate_log(log_path, start_it)
+    else:
+        log_path.write_text("")
+    (run_dir / "config.json").write_text(json.dumps(cfg.resolved(), indent=2, default=str))
+    per_iter = cfg.runner.num_steps_per_env * env.num_envs * env.decision_steps
+    limit = env.limit[env.index]
+    stats = _Stats(env.dt, limit)
+    echo = echo or tqdm.write
+    obs = env.get_observations()
+    alg.train_mode()
+    samples, wall = samples0, wall0
+    line: dict[str, Any] = {}
+    checkpoint: Path | None = Path(resume) if resume is not None else None
+    bar = tqdm(total=total_it, initial=start_it, disable=not progress, unit="it", dynamic_ncols=True, desc=cfg.name)
+
+    def save(it: int) -> Path:
+        path = run_dir / f"model_{it}.pt"
+        runner.current_learning_iteration = it
+        runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
+                                      "config_name": cfg.name, "rng": _rng_state(env)})
+        return path
+
+    try:
+        for it in range(start_it, total_it):
+            t0 = time.perf_counter()
+            with torch.inference_mode():
+                for _ in range(cfg.runner.num_steps_per_env):
+                    actions = alg.act(obs)
+                    before = env.applied[:, env.index].copy()
+                    obs, rewards, dones, extras = env.step(actions)
+                    alg.process_env_step(obs, rewards, dones, extras)
+                    # |Δ applied attack| per tick, as a fraction of the range (only environments that went on)
+                    kept = ~dones.numpy()
+                    delta = np.abs(env.applied[:, env.index] - before)[kept] / np.maximum(limit, 1e-12)
+                    stats.add(env, rewards.numpy(), dones.numpy(), float(delta.mean()) if delta.size else 0.0)
+                t1 = time.perf_counter()
+                alg.compute_returns(obs)
+            losses = alg.update()
+            t2 = time.perf_counter()
+            samples += per_iter
+            wall += t2 - t0
+            line = {"iteration": it, "samples": samples, "wall_time_s": round(wall, 3),
+                    "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
+                    "samples_per_s": round(per_iter / (t2 - t0), 1), **stats.summary(),
+                    **{f"loss_{k}": float(v) for k, v in losses.items() if k != "lipschitz_bound"},
+                    "lipschitz_bound": float(losses.get("lipschitz_bound", math.nan)),
+                    "learning_rate": float(alg.learning_rate),
+                    "action_std": float(alg.get_policy().output_std.detach().mean())}
+            stats.clear()
+            with log_path.open("a") as fh:
+                fh.write(json.dumps(line) + "\n")
+            bar.update(1)
+            bar.set_postfix(success=_fmt(line["success_rate"]), fall_s=_fmt(line["time_to_fall_s"]),
+                            sps=f"{line['samples_per_s']:.0f}", refresh=False)
+            if it % cfg.runner.log_interval == 0 or it == total_it - 1:
+                echo(format_line(line))
+            if it % cfg.runner.save_interval == 0 or it == total_it - 1:
+                checkpoint = save(it)
+    except KeyboardInterrupt:
+        if line and checkpoint != run_dir / f"model_{line['iteration']}.pt":
+            checkpoint = save(line["iteration"])
+        echo(f"interrupted; last checkpoint {checkpoint} (continue with --resume {checkpoint})")
+        raise
+    finally:
+        bar.close()
+    return AdversaryResult(run_dir=run_dir, checkpoint=checkpoint, iterations=total_it, samples=samples,
+                           wall_time_s=wall, last=line)
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def format_line(line: dict[str, Any]) -> str:
+    terms = " ".join(f"{k[4:]} {v:+.3f}" for k, v in line.items() if k.startswith("rew_"))
+    return (f"it {line['iteration']:5d}  {line['samples'] / 1e6:6.2f}M samples  {line['wall_time_s']:6.0f} s  "
+            f"{line['samples_per_s']:6.0f}/s  success {_fmt(line['success_rate'])}  fall at "
+            f"{_fmt(line['time_to_fall_s'])} s  |Δ| {line['mean_abs_delta']:.3f}  L {line['lipschitz_bound']:.1f}  "
+            f"std {line['action_std']:.2f}  | {terms}")
+
+
+def load_adversary_actor(cfg: AdversaryTrainConfig, checkpoint: Path) -> torch.nn.Module:
+    """The deterministic actor of a checkpoint, as a TorchScript-able module."""
+    if not Path(checkpoint).is_file():
+        raise ConfigError(f"checkpoint: no such file {checkpoint}")
+    env = AdversaryEnv(cfg, num_envs=1)
+    runner, _ = make_runner(cfg, env)
+    runner.load(str(checkpoint), load_cfg={"actor": True})
+    return runner.alg.get_policy().as_jit().eval()

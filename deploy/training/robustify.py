@@ -1,0 +1,229 @@
+"""`locokit robustify`: finetune a locomotion policy with some of its environments under a frozen adversary.
+
+The paper's patch step: the policy's own task, rewards and PPO (its training config), warm-started — the
+actor (normaliser, MLP) from the exported TorchScript file, the critic from the training checkpoint when one
+is given, else fitted first for `critic_warmup_iterations` with the actor frozen (an exported policy carries
+no critic) — with `adversary_fraction` of the environments (default 5 %) attacked by the adversary through
+the envelope, as the daemon would apply it, and the rest under the task's usual randomisation and pushes.
+The result is exported with its contract, like a trained policy, and its card says how it was made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rsl_rl.runners import OnPolicyRunner
+from tensordict import TensorDict
+
+from attacker.adversary import AdversaryNetwork
+from attacker.adversary_contract import AdversaryContract, load_adversary_contract
+from bus.errors import ConfigError, ContractError
+from bus.records import build
+from deploy.contract import load_contract
+from deploy.training.attack_batch import BatchAttack
+from deploy.training.config import TrainConfig, load_train_config
+from deploy.training.vec_env import RslVecEnv
+from sim_bridge.batch_env import BatchEnv
+
+
+@dataclass(frozen=True, slots=True)
+class _RobustifyFile:
+    name: str
+    train_config: str            # the policy's training config: task, rewards, networks, PPO
+    policy: str                  # the exported policy's contract (TorchScript), warm start of the actor
+    adversary: str               # the frozen adversary's contract
+    seed: int
+    run_dir: str
+    export_dir: str
+    max_iterations: int          # finetuning iterations, after the critic's warm-up
+    checkpoint: str = ""         # the policy's rsl_rl checkpoint (actor and critic); "" = the exported actor only
+    critic_warmup_iterations: int = 20
+    adversary_fraction: float = 0.05
+    envelope_scale: float = 1.0
+    init_std: float = 0.3        # the action noise finetuning starts with (an export keeps no std)
+    learning_rate: float = 1.0e-4
+
+    def __post_init__(self) -> None:
+        checks = {"max_iterations": self.max_iterations >= 1,
+                  "critic_warmup_iterations": self.critic_warmup_iterations >= 0,
+                  "adversary_fraction": 0 <= self.adversary_fraction <= 1, "envelope_scale": self.envelope_scale >= 0,
+                  "init_std": self.init_std > 0, "learning_rate": self.learning_rate > 0}
+        if bad := [k for k, ok in checks.items() if not ok]:
+            raise ValueError(f"out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
+
+
+@dataclass(frozen=True, slots=True)
+class RobustifyConfig:
+    path: Path
+    file: _RobustifyFile
+    train: TrainConfig           # the policy's config, with this run's seed, directories and iterations
+    policy_contract: Path
+    adversary: AdversaryContract
+    checkpoint: Path | None
+
+    @property
+    def warmup(self) -> int:
+        return 0 if self.checkpoint is not None else self.file.critic_warmup_iterations
+
+
+def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig:
+    """`overrides`: adversary, policy, checkpoint (paths), adversary_fraction, max_iterations, seed, run_dir,
+    export_dir, num_envs."""
+    path = Path(path).resolve()
+    try:
+        raw = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such robustify config") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    for key in ("adversary", "policy", "checkpoint", "run_dir", "export_dir"):
+        if overrides.get(key) is not None:
+            raw[key] = str(Path(overrides[key]).resolve())
+    for key in ("adversary_fraction", "max_iterations", "seed"):
+        if overrides.get(key) is not None:
+            raw[key] = overrides[key]
+    f: _RobustifyFile = build(_RobustifyFile, raw, str(path))
+    rel = path.parent
+    warmup = 0 if f.checkpoint else f.critic_warmup_iterations
+    train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir, export_dir=rel / f.export_dir,
+                              max_iterations=warmup + f.max_iterations, num_envs=overrides.get("num_envs"))
+    train = dataclasses.replace(train, name=f.name,
+                                algorithm=dataclasses.replace(train.algorithm, learning_rate=f.learning_rate))
+    policy = (rel / f.policy).resolve()
+    load_contract(policy, train.robot.joint_names, train.task.decimation * train.robot.model.physics_dt_s)
+    adversary = load_adversary_contract((rel / f.adversary).resolve())
+    if adversary.joint_names and set(adversary.joint_names) != set(train.robot.joint_names):
+        raise ContractError(f"{adversary.path}: its joints {list(adversary.joint_names)} are not the robot's "
+                            f"{list(train.robot.joint_names)}")
+    checkpoint = (rel / f.checkpoint).resolve() if f.checkpoint else None
+    if checkpoint is not None and not checkpoint.is_file():
+        raise ConfigError(f"{path} checkpoint: no such file {checkpoint}")
+    return RobustifyConfig(path=path, file=f, train=train, policy_contract=policy, adversary=adversary,
+                           checkpoint=checkpoint)
+
+
+class RobustifyEnv(RslVecEnv):
+    """The policy's environments; the first `adversary_fraction` of them attacked by the frozen adversary."""
+
+    def __init__(self, cfg: RobustifyConfig) -> None:
+        t = cfg.train
+        env = BatchEnv(t.robot.model, t.robot.joint_names, t.robot.default_joint_angles, t.task, seed=t.seed,
+                       nthread=t.num_threads)
+        n = env.num_envs
+        attacked = np.arange(n) < math.ceil(cfg.file.adversary_fraction * n)
+        c = cfg.adversary
+        self.network = AdversaryNetwork(c)
+        self.perm = _joint_perm(c, t.robot.joint_names)
+        self.attack = BatchAttack(env, envelope=t.robot.attack.scaled(cfg.file.envelope_scale), outputs=c.outputs,
+                                  output_index=c.output_index, terms=c.terms, obs_clip=c.obs_clip, attacked=attacked)
+        self.ticks_per_decision = max(1, round(1.0 / (c.rate_hz * env.dt)))
+        self._tick = 0
+        self._proposal = np.zeros_like(self.attack.applied)
+        super().__init__(env, t.resolved())
+        self._attack_then_observe()
+
+    def _attack_then_observe(self) -> None:
+        # As the daemon's tick: the adversary decides from the state now, then the policy sees the attack.
+        a = self.attack
+        if self._tick % self.ticks_per_decision == 0 and a.attacked.any():
+            obs = a.observe()[a.attacked]
+            out = np.zeros_like(a.last_output)
+            out[a.attacked] = np.clip(self.network.forward_batch(obs), -1.0, 1.0)
+            a.last_output[a.attacked] = out[a.attacked]
+            self._proposal = a.proposal(out)
+        a.tick(self._proposal)
+        self._obs = self._wrap(self.env.compute_observations())
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        _, rewards, dones, info = self.env.step(actions.detach().cpu().numpy())
+        done = np.flatnonzero(dones)
+        self.attack.reset(done)
+        self._proposal[done] = 0.0
+        self._tick += 1
+        self._attack_then_observe()
+        self.last_terms = info["terms"]
+        extras = {"time_outs": torch.from_numpy(info["time_outs"])}
+        return self._obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras
+
+
+def _joint_perm(c: AdversaryContract, joints: tuple[str, ...]) -> np.ndarray | None:
+    if not c.joint_names:
+        return None
+    if tuple(c.joint_names) != tuple(joints):
+        raise ContractError(f"{c.path} [adversary] joint_names: robustification observes joints in the policy's "
+                            f"order {list(joints)}; the adversary's are {list(c.joint_names)}")
+    return None
+
+
+def warm_start_from_export(cfg: RobustifyConfig):
+    """The actor's normaliser and MLP from the exported TorchScript policy, its noise at `init_std`; the
+    critic's normaliser from the actor's (both read the same observation). With a checkpoint: all of it."""
+    def load(runner: OnPolicyRunner) -> None:
+        if cfg.checkpoint is not None:
+            runner.load(str(cfg.checkpoint), load_cfg={"actor": True, "critic": True, "optimizer": False})
+        else:
+            contract = load_contract(cfg.policy_contract, cfg.train.robot.joint_names,
+                                     cfg.train.task.decimation * cfg.train.robot.model.physics_dt_s)
+            if contract.format != "torchscript":
+                raise ConfigError(f"{cfg.path} policy: expected a TorchScript policy's contract, got {contract.format}")
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", category=DeprecationWarning)
+                exported = torch.jit.load(str(contract.policy_file), map_location="cpu").state_dict()
+            actor = runner.alg.actor
+            own = actor.state_dict()
+            missing = [k for k in exported if k not in own or own[k].shape != exported[k].shape]
+            if missing:
+                raise ContractError(f"{contract.policy_file}: its network does not fit the training config's actor "
+                                    f"{list(cfg.train.actor.hidden_dims)} (mismatched: {missing[:4]})")
+            actor.load_state_dict({**own, **exported})
+            critic = runner.alg.critic
+            if cfg.train.critic.obs_normalization and cfg.train.actor.obs_normalization:
+                critic.obs_normalizer.load_state_dict(actor.obs_normalizer.state_dict())
+        with torch.no_grad():
+            dist = runner.alg.actor.distribution
+            if hasattr(dist, "std_param"):
+                dist.std_param.fill_(cfg.file.init_std)
+            elif hasattr(dist, "log_std_param"):
+                dist.log_std_param.fill_(math.log(cfg.file.init_std))
+    return load
+
+
+def robustify(cfg: RobustifyConfig, *, progress: bool = True):
+    from deploy.training.trainer import train
+
+    env = RobustifyEnv(cfg)
+    return train(cfg.train, progress=progress, env=env, warm_start=warm_start_from_export(cfg),
+                 actor_frozen_until=cfg.warmup,
+                 infos={"robustify": {"adversary": str(cfg.adversary.path), "policy": str(cfg.policy_contract),
+                                      "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}})
+
+
+def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
+    """The finetuned policy as a trained one is exported (TorchScript, ONNX, contracts, card), and the card
+    says it was robustified, against what and from what."""
+    from deploy.training.export import CARD, export_checkpoint
+
+    written = export_checkpoint(cfg.train, checkpoint)
+    card = cfg.train.export_dir / CARD
+    try:
+        config = cfg.path.relative_to(Path.cwd())
+    except ValueError:
+        config = cfg.path
+    text = card.read_text().replace("Trained and exported by `locokit train-policy --config",
+                                    "Finetuned by `locokit robustify --config " + f"{config}` from the policy's "
+                                    "training config `", 1)
+    text += (f"\nRobustified from `{cfg.policy_contract.name}` in `{cfg.policy_contract.parent.name}` against "
+             f"`{cfg.adversary.path.parent.name}/{cfg.adversary.path.name}`: {cfg.file.adversary_fraction:.0%} of the "
+             f"environments attacked (envelope × {cfg.file.envelope_scale:g}), {cfg.warmup} critic warm-up "
+             f"iterations then {cfg.file.max_iterations} of finetuning at learning rate {cfg.file.learning_rate:g}, "
+             f"initial action std {cfg.file.init_std:g}.\n")
+    card.write_text(text)
+    return written

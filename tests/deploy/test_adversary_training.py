@@ -1,0 +1,161 @@
+"""Adversary training: the config, the environment's envelope and observations, a tiny run that learns, the export
+reloading and reproducing, and robustification's warm start and attacked share."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from attacker.adversary import LearnedAdversary
+from attacker.adversary_export import export_random_adversary
+from attacker.observation import AttackObservation
+from bus.errors import ConfigError
+from deploy.training.adversary_config import load_adversary_config
+from deploy.training.adversary_env import AdversaryEnv
+
+A1_ADVERSARY = Path("configs/attack/a1_base_force.toml")
+ANYMAL_ADVERSARY = Path("configs/attack/anymal_c_base_force.toml")
+
+
+def tiny_config(run_dir: Path, *, iterations: int = 12, **adversary):
+    """64 A1s, 3 s episodes, the committed config's networks and PPO otherwise."""
+    cfg = load_adversary_config(A1_ADVERSARY, num_envs=64, max_iterations=iterations, run_dir=run_dir,
+                                export_dir=run_dir / "export")
+    return dataclasses.replace(
+        cfg, num_threads=1, runner=dataclasses.replace(cfg.runner, save_interval=100),
+        task=dataclasses.replace(cfg.task, episode_length_s=3.0),
+        adversary=dataclasses.replace(cfg.adversary, **adversary))
+
+
+def test_the_committed_configs_load_and_take_the_policy_contracts_values():
+    for path in (A1_ADVERSARY, ANYMAL_ADVERSARY):
+        cfg = load_adversary_config(path)
+        c = cfg.policy_contract
+        assert cfg.task.kp == c.kp[0] and cfg.task.kd == c.kd[0] and cfg.task.action_scale == c.action_scale
+        assert cfg.task.fall_tilt_deg == cfg.robot.fall_tilt_deg and cfg.task.max_push_force_n == 0
+        dof = next(t for t in cfg.terms if t.name == "dof_pos")
+        assert np.array_equal(dof.offset, c.default_joint_angles)   # "default_joint_angles" resolved
+
+
+def test_bad_configs_are_refused_naming_the_key(tmp_path):
+    text = A1_ADVERSARY.read_text().replace('"../', f'"{A1_ADVERSARY.parent.resolve()}/../')
+    for old, new, key in [('outputs = ["base_force_x", "base_force_y"]', 'outputs = ["base_force_q"]', "base_force_q"),
+                          ("[task]", "[task]\nkp = 30.0", "kp"),
+                          ("rate_hz = 50.0", "rate_hz = 7.0", "rate_hz"),
+                          ("envelope_scale = 1.0", 'envelope_scale = 1.0\noutput_range = { base_force_z = [0, 1] }',
+                           "output_range")]:
+        bad = tmp_path / "bad.toml"
+        bad.write_text(text.replace(old, new, 1))
+        with pytest.raises(ConfigError, match=key):
+            load_adversary_config(bad)
+
+
+def test_the_environment_holds_the_attack_inside_the_envelope(tmp_path):
+    cfg = tiny_config(tmp_path, output_range={"base_force_y": (0.0, 1.0)})
+    env = AdversaryEnv(cfg, num_envs=16)
+    limit = cfg.robot.attack.base_force_max_n
+    rng = np.random.default_rng(0)
+    prev = env.applied.copy()
+    for _ in range(60):
+        _, _, dones, _ = env.step(torch.from_numpy(rng.uniform(-3, 3, (16, 2)).astype(np.float32)))
+        f = env.applied[:, 6:9]
+        assert np.all(np.abs(f[:, 0]) <= limit + 1e-9) and np.all(f[:, 1] >= 0) and np.all(f[:, 2] == 0)
+        go_on = ~dones.numpy()
+        assert np.all(np.abs(env.applied - prev)[go_on] <= 0.1 * limit + 1e-9)   # 10 % of the range per tick
+        assert np.array_equal(env.env.attack_base_force, f)
+        prev = env.applied.copy()
+
+
+def test_the_adversary_sees_in_training_what_it_sees_at_run_time(tmp_path):
+    """The same state, observed by the training environment and by the run-time source from bus messages."""
+    cfg = tiny_config(tmp_path)
+    env = AdversaryEnv(cfg, num_envs=4)
+    for _ in range(7):
+        env.step(torch.full((4, 2), 0.5))
+    contract = export_random_adversary(tmp_path / "adv", rng=np.random.default_rng(1),
+                                       terms=cfg.observation_table["terms"], outputs=cfg.adversary.outputs,
+                                       rate_hz=50.0, joint_names=cfg.policy_contract.joint_names)
+    source = LearnedAdversary(cfg.robot.attack, period_s=0.02, contract=contract)
+    source._last_output = env.attack.last_output[2].copy()
+    e = env.env
+    lin, ang = e.base_velocities()
+    names = tuple(reversed(cfg.policy_contract.joint_names))   # a bridge's own order: mapped by name
+    order = [cfg.policy_contract.joint_names.index(n) for n in names]
+    seen = AttackObservation(base_lin_vel_body=lin[2], base_ang_vel_body=ang[2], base_quat=e.qpos[2, 3:7],
+                             command=e.commands[2], joint_names=names, joint_pos=e.qpos[2, e._qadr][order],
+                             joint_vel=e.qvel[2, e._dadr][order])
+    np.testing.assert_allclose(source.observe(seen), env.get_observations()["adversary"][2].numpy(), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from deploy.training.adversary_trainer import train_adversary
+
+    run_dir = tmp_path_factory.mktemp("adversary")
+    torch.manual_seed(0)
+    cfg = tiny_config(run_dir, iterations=15)
+    result = train_adversary(cfg, progress=False, echo=lambda s: None)
+    return cfg, result
+
+
+def test_a_tiny_training_run_improves_the_adversarys_reward(tiny_run):
+    cfg, result = tiny_run
+    lines = [json.loads(line) for line in (result.run_dir / "progress.jsonl").open()]
+    assert len(lines) == 15 and {"success_rate", "time_to_fall_s", "lipschitz_bound", "mean_abs_delta"} <= set(lines[0])
+    rewards = np.array([ln["mean_step_reward"] for ln in lines])
+    assert rewards[-4:].mean() > rewards[:4].mean() + 0.002, rewards
+
+
+def test_the_exported_adversary_reloads_and_reproduces_the_checkpoint(tiny_run, tmp_path):
+    from deploy.training.adversary_export import export_trained_adversary
+    from deploy.training.adversary_trainer import load_adversary_actor
+
+    cfg, result = tiny_run
+    contract = export_trained_adversary(cfg, result.checkpoint, tmp_path)
+    assert (tmp_path / "CARD.md").is_file() and (tmp_path / "adversary.pt").stat().st_size < 5e6
+    source = LearnedAdversary(cfg.robot.attack, period_s=0.02, contract=contract)   # golden pair checked
+    actor = load_adversary_actor(cfg, result.checkpoint)
+    obs = np.random.default_rng(2).normal(size=(32, source.contract.obs_dim)).astype(np.float32)
+    with torch.no_grad():
+        expected = actor(torch.from_numpy(obs)).numpy()
+    np.testing.assert_allclose(source.network.forward_batch(obs), expected, atol=1e-6)
+
+
+def test_robustify_starts_from_the_exported_policy_and_attacks_only_its_share(tmp_path):
+    from deploy.training.robustify import RobustifyEnv, load_robustify_config, warm_start_from_export
+    from deploy.training.trainer import make_runner
+
+    adversary = export_random_adversary(tmp_path / "adv", rng=np.random.default_rng(3))
+    cfg_file = tmp_path / "robust.toml"
+    root = Path("configs").resolve()
+    cfg_file.write_text(f'''name = "robust"
+train_config = "{root}/train/a1_flat.toml"
+policy = "{root}/policies/a1_flat/policy.toml"
+adversary = "{adversary}"
+seed = 3
+run_dir = "{tmp_path}/run"
+export_dir = "{tmp_path}/export"
+max_iterations = 1
+adversary_fraction = 0.25
+''')
+    cfg = load_robustify_config(cfg_file, num_envs=16)
+    env = RobustifyEnv(cfg)
+    runner, _ = make_runner(cfg.train, env)
+    warm_start_from_export(cfg)(runner)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        exported = torch.jit.load(str(Path("configs/policies/a1_flat/policy.pt")))
+    obs = torch.from_numpy(np.random.default_rng(4).normal(size=(8, 48)).astype(np.float32))
+    with torch.no_grad():
+        torch.testing.assert_close(runner.alg.get_policy().as_jit()(obs), exported(obs))
+    assert float(runner.alg.actor.output_std.mean()) == pytest.approx(cfg.file.init_std)
+    for _ in range(30):
+        env.step(torch.zeros(16, 12))
+    pushed = np.any(env.env.attack_base_force != 0, axis=1)
+    assert pushed[:4].any() and not pushed[4:].any()
