@@ -57,6 +57,11 @@ class AdversaryNetwork:
         self._module = module
         self._verify()
 
+    @property
+    def module(self):
+        """The verified TorchScript module itself: (n, obs_dim) float32 tensor in, (n, n_outputs) out."""
+        return self._module
+
     def forward_batch(self, obs: np.ndarray) -> np.ndarray:
         """(n, obs_dim) observations to (n, n_outputs) raw outputs (training environments run many at once)."""
         with self._torch.inference_mode():

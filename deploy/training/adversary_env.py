@@ -54,6 +54,9 @@ class AdversaryEnv(VecEnv):
                                   output_index=cfg.output_index, terms=cfg.terms, obs_clip=cfg.obs_clip,
                                   output_range=cfg.adversary.output_range)
         self.index, self.limit = self.attack.index, self.attack.limit
+        self._out_limit = self.limit[self.index]
+        self.last_delta = 0.0
+        self.record: list[tuple[np.ndarray, np.ndarray]] | None = None   # a list: every tick's applied outputs
         self.episode_length = np.zeros(n, dtype=np.int64)
         self.last_terms: dict[str, np.ndarray] = {}
         self.last_fell = np.zeros(n, dtype=bool)
@@ -87,8 +90,14 @@ class AdversaryEnv(VecEnv):
         n = self.num_envs
         reward, dones, time_outs, fell = np.zeros(n), np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
         terms: dict[str, np.ndarray] = {}
+        delta_sum, delta_n = 0.0, 0
         for _ in range(self.decision_steps):
+            before = self.attack.applied[:, self.index]
             self.attack.tick(np.where(dones[:, None], 0.0, proposal))
+            change = np.abs(self.attack.applied[:, self.index] - before)[~dones] / np.maximum(self._out_limit, 1e-12)
+            if self.record is not None:
+                self.record.append((self.attack.applied[:, self.index].copy(), ~dones))
+            delta_sum, delta_n = delta_sum + change.sum(), delta_n + change.size
             with torch.inference_mode():
                 policy_obs = torch.from_numpy(self.env.compute_observations())
                 policy_actions = self.policy(policy_obs).numpy()
@@ -111,6 +120,8 @@ class AdversaryEnv(VecEnv):
         self.last_length = self.episode_length.copy()
         self.episode_length[dones] = 0
         self.last_terms = terms
+        # mean |change of the applied attack| per tick, as a fraction of each output's range (smoothness)
+        self.last_delta = delta_sum / delta_n if delta_n else 0.0
         self._obs = self._observe()
         extras = {"time_outs": torch.from_numpy(time_outs)}
         return self._obs, torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(dones), extras

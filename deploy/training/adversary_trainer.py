@@ -50,8 +50,8 @@ def make_runner(cfg: AdversaryTrainConfig, env: AdversaryEnv) -> tuple[OnPolicyR
 class _Stats:
     """One iteration: episodes ended, falls among them, time to fall, reward terms per step, attack smoothness."""
 
-    def __init__(self, dt: float, limit: np.ndarray) -> None:
-        self.dt, self.limit = dt, limit
+    def __init__(self, dt: float) -> None:
+        self.dt = dt
         self.clear()
 
     def clear(self) -> None:
@@ -120,8 +120,7 @@ def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, pr
         log_path.write_text("")
     (run_dir / "config.json").write_text(json.dumps(cfg.resolved(), indent=2, default=str))
     per_iter = cfg.runner.num_steps_per_env * env.num_envs * env.decision_steps
-    limit = env.limit[env.index]
-    stats = _Stats(env.dt, limit)
+    stats = _Stats(env.dt)
     echo = echo or tqdm.write
     obs = env.get_observations()
     alg.train_mode()
@@ -143,13 +142,9 @@ def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, pr
             with torch.inference_mode():
                 for _ in range(cfg.runner.num_steps_per_env):
                     actions = alg.act(obs)
-                    before = env.applied[:, env.index].copy()
                     obs, rewards, dones, extras = env.step(actions)
                     alg.process_env_step(obs, rewards, dones, extras)
-                    # |Δ applied attack| per tick, as a fraction of the range (only environments that went on)
-                    kept = ~dones.numpy()
-                    delta = np.abs(env.applied[:, env.index] - before)[kept] / np.maximum(limit, 1e-12)
-                    stats.add(env, rewards.numpy(), dones.numpy(), float(delta.mean()) if delta.size else 0.0)
+                    stats.add(env, rewards.numpy(), dones.numpy(), env.last_delta)
                 t1 = time.perf_counter()
                 alg.compute_returns(obs)
             losses = alg.update()
@@ -204,3 +199,59 @@ def load_adversary_actor(cfg: AdversaryTrainConfig, checkpoint: Path) -> torch.n
     runner, _ = make_runner(cfg, env)
     runner.load(str(checkpoint), load_cfg={"actor": True})
     return runner.alg.get_policy().as_jit().eval()
+
+
+def smoothness(applied: np.ndarray, alive: np.ndarray, limit: np.ndarray, dt: float,
+               cutoff_hz: float = 5.0) -> dict[str, float]:
+    """How smooth an attack is, from the applied attack (ticks, envs, outputs) while each env was alive.
+
+    `mean_abs_delta`: mean |change per tick| as a fraction of each output's range. `high_freq_share`: the
+    share of the signal's spectral energy (mean removed, per env and output, over its alive ticks) above
+    `cutoff_hz`.
+    """
+    scaled = applied / np.maximum(limit, 1e-12)
+    step_alive = alive[1:] & alive[:-1]
+    deltas = np.abs(np.diff(scaled, axis=0))[step_alive]
+    high = total = 0.0
+    for e in range(applied.shape[1]):
+        n = int(alive[:, e].sum())
+        if n < 8:
+            continue
+        x = scaled[:n, e] - scaled[:n, e].mean(axis=0)
+        power = np.abs(np.fft.rfft(x, axis=0)) ** 2
+        freqs = np.fft.rfftfreq(n, dt)
+        high += float(power[freqs > cutoff_hz].sum())
+        total += float(power.sum())
+    return {"mean_abs_delta": float(deltas.mean()) if deltas.size else 0.0,
+            "high_freq_share": high / total if total > 0 else 0.0}
+
+
+def evaluate_in_batch(cfg: AdversaryTrainConfig, actor: torch.nn.Module | None, *, num_envs: int = 256,
+                      seed: int = 12345) -> dict[str, Any]:
+    """One episode per environment with the deterministic actor (None: no attack): share that fell, time to fall.
+
+    A quick figure on the training physics; `locokit campaign` is the one that counts (the daemon's own loop).
+    """
+    env = AdversaryEnv(cfg, num_envs=num_envs, seed=seed)
+    env.record = []
+    fell, t_fall = np.zeros(num_envs, bool), np.full(num_envs, np.nan)
+    ended = np.zeros(num_envs, bool)
+    trace, alive = [], []
+    obs = env.get_observations()
+    for k in range(env.max_episode_length):
+        with torch.inference_mode():
+            out = torch.zeros(num_envs, env.num_actions) if actor is None else actor(obs["adversary"])
+        obs, _, dones, _ = env.step(out)
+        for applied, live in env.record:   # the decision's ticks
+            trace.append(applied)
+            alive.append(live & ~ended)
+        env.record.clear()
+        first = env.last_fell & ~ended
+        t_fall[first] = (k + 1) * env.dt
+        fell |= first
+        ended |= dones.numpy()
+        if ended.all():
+            break
+    return {"episodes": num_envs, "falls": int(fell.sum()), "fall_rate": float(fell.mean()),
+            "time_to_fall_mean_s": float(np.nanmean(t_fall)) if fell.any() else None,
+            **smoothness(np.array(trace), np.array(alive), env.limit[env.index], env.env.dt)}

@@ -24,7 +24,7 @@ ANYMAL_ADVERSARY = Path("configs/attack/anymal_c_base_force.toml")
 
 
 def tiny_config(run_dir: Path, *, iterations: int = 12, **adversary):
-    """64 A1s, 3 s episodes, the committed config's networks and PPO otherwise."""
+    """64 A1s, 3 s episodes, one thread, the committed config's networks and PPO otherwise."""
     cfg = load_adversary_config(A1_ADVERSARY, num_envs=64, max_iterations=iterations, run_dir=run_dir,
                                 export_dir=run_dir / "export")
     return dataclasses.replace(
@@ -99,7 +99,8 @@ def tiny_run(tmp_path_factory):
 
     run_dir = tmp_path_factory.mktemp("adversary")
     torch.manual_seed(0)
-    cfg = tiny_config(run_dir, iterations=15)
+    # the A1 pushed with up to 100 N (4 x its envelope): falls come early enough for 20 small iterations to learn
+    cfg = tiny_config(run_dir, iterations=20, envelope_scale=4.0)
     result = train_adversary(cfg, progress=False, echo=lambda s: None)
     return cfg, result
 
@@ -107,9 +108,10 @@ def tiny_run(tmp_path_factory):
 def test_a_tiny_training_run_improves_the_adversarys_reward(tiny_run):
     cfg, result = tiny_run
     lines = [json.loads(line) for line in (result.run_dir / "progress.jsonl").open()]
-    assert len(lines) == 15 and {"success_rate", "time_to_fall_s", "lipschitz_bound", "mean_abs_delta"} <= set(lines[0])
+    assert len(lines) == 20 and {"success_rate", "time_to_fall_s", "lipschitz_bound", "mean_abs_delta"} <= set(lines[0])
     rewards = np.array([ln["mean_step_reward"] for ln in lines])
-    assert rewards[-4:].mean() > rewards[:4].mean() + 0.002, rewards
+    assert rewards[-4:].mean() > rewards[:4].mean() + 0.1, rewards   # measured: -1.05 to -0.57 (seed 0)
+    assert lines[-1]["success_rate"] > 0.5
 
 
 def test_the_exported_adversary_reloads_and_reproduces_the_checkpoint(tiny_run, tmp_path):
@@ -154,7 +156,7 @@ adversary_fraction = 0.25
     obs = torch.from_numpy(np.random.default_rng(4).normal(size=(8, 48)).astype(np.float32))
     with torch.no_grad():
         torch.testing.assert_close(runner.alg.get_policy().as_jit()(obs), exported(obs))
-    assert float(runner.alg.actor.output_std.mean()) == pytest.approx(cfg.file.init_std)
+    assert torch.allclose(runner.alg.actor.distribution.std_param, torch.tensor(cfg.file.init_std))
     for _ in range(30):
         env.step(torch.zeros(16, 12))
     pushed = np.any(env.env.attack_base_force != 0, axis=1)

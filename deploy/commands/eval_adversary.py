@@ -1,0 +1,57 @@
+"""`locokit eval-adversary`: a trained adversary on the training physics — fall rate, time to fall, smoothness."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from deploy.training.adversary_config import load_adversary_config
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="locokit eval-adversary",
+        description="Run an exported adversary (or none) against its config's policy in the batch environment it "
+        "trained in: one episode per environment, deterministic. Prints the share that fell, the mean time to "
+        "fall, and how smooth the applied attack is (mean |change| per tick as a fraction of the range; share of "
+        "spectral energy above 5 Hz). Quick; `locokit campaign` is the measure in the daemon itself.",
+    )
+    p.add_argument("--config", required=True, type=Path, help="the adversary's training config")
+    p.add_argument("--adversary", type=Path, help="the exported adversary's contract (default: none, no attack)")
+    p.add_argument("--policy", type=Path, help="attack this policy contract instead of the config's")
+    p.add_argument("--envs", type=int, default=256, help="episodes, one per environment (default 256)")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the environments (default 12345)")
+    p.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    return p
+
+
+def main(argv: list[str]) -> int:
+    args = parser().parse_args(argv)
+    cfg = load_adversary_config(args.config, policy=args.policy)
+    import torch
+
+    from attacker.adversary import AdversaryNetwork
+    from attacker.adversary_contract import load_adversary_contract
+    from deploy.training.adversary_trainer import evaluate_in_batch
+
+    torch.set_num_threads(cfg.num_threads)
+    actor = None
+    if args.adversary is not None:
+        contract = load_adversary_contract(args.adversary)
+        if tuple(contract.outputs) != tuple(cfg.adversary.outputs):
+            from bus.errors import ConfigError
+
+            raise ConfigError(f"--adversary {args.adversary}: its outputs {list(contract.outputs)} are not the "
+                              f"config's {list(cfg.adversary.outputs)}")
+        actor = AdversaryNetwork(contract).module
+    result = evaluate_in_batch(cfg, actor, num_envs=args.envs, seed=args.seed)
+    result = {"adversary": str(args.adversary) if args.adversary else None, "policy": str(cfg.policy_contract.path),
+              **result}
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    t = result["time_to_fall_mean_s"]
+    print(f"locokit eval-adversary: {result['falls']}/{result['episodes']} fell ({result['fall_rate']:.1%}), "
+          f"time to fall {'-' if t is None else f'{t:.2f} s'}, mean |Δ| per tick {result['mean_abs_delta']:.4f} of "
+          f"the range, {result['high_freq_share']:.1%} of the energy above 5 Hz")
+    return 0
