@@ -19,7 +19,7 @@ import numpy as np
 
 from attacker.adversary_contract import AdversaryContract, AdversaryTerm, load_adversary_contract
 from attacker.envelope import AttackVector, EnvelopeConfig
-from attacker.observation import AttackObservation, projected_gravity
+from attacker.observation import AttackObservation, heading, projected_gravity
 from bus.errors import ContractError
 
 # A rate whose period is within this of a whole number of proposal periods counts as one.
@@ -149,6 +149,8 @@ class LearnedAdversary:
                                          "commands": obs.command, "last_output": self._last_output}
         if "projected_gravity" in names:
             values["projected_gravity"] = projected_gravity(obs.base_quat)
+        if "heading" in names:
+            values["heading"] = heading(obs.base_quat)
         if "dof_pos" in names or "dof_vel" in names:
             joints = self._joints(obs.joint_names)
             values["dof_pos"], values["dof_vel"] = obs.joint_pos[joints], obs.joint_vel[joints]

@@ -33,6 +33,7 @@ TERM_SIZES: Mapping[str, int] = {
     "base_ang_vel": 3,        # estimate, base frame, rad/s
     "projected_gravity": 3,   # unit gravity in the base frame, from the estimated orientation
     "commands": 3,            # the operator's twist vx, vy, wz (before the attack)
+    "heading": 2,             # cos, sin of the estimated yaw: where the world-frame forces point for the robot
     "dof_pos": PER_JOINT,     # joint positions, rad (subtract defaults with `offset`)
     "dof_vel": PER_JOINT,     # joint velocities, rad/s
     "last_output": PER_OUTPUT,  # the adversary's own previous output, clipped to [-1, 1]

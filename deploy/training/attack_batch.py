@@ -15,6 +15,7 @@ import numpy as np
 from attacker.adversary import observation_batch
 from attacker.adversary_contract import AdversaryTerm
 from attacker.envelope import EnvelopeConfig, bound_step
+from attacker.observation import heading
 from sim_bridge.batch_env import BatchEnv, projected_gravity_batch
 
 
@@ -43,7 +44,8 @@ class BatchAttack:
         e = self.env
         lin, ang = e.base_velocities()
         values = {"base_lin_vel": lin, "base_ang_vel": ang,
-                  "projected_gravity": projected_gravity_batch(e.qpos[:, 3:7]), "commands": e.commands,
+                  "projected_gravity": projected_gravity_batch(e.qpos[:, 3:7]), "heading": heading(e.qpos[:, 3:7]),
+                  "commands": e.commands,
                   "dof_pos": e.qpos[:, e._qadr], "dof_vel": e.qvel[:, e._dadr], "last_output": self.last_output}
         return observation_batch(self.terms, values, self.obs_clip)
 

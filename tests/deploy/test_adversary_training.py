@@ -47,17 +47,18 @@ def test_bad_configs_are_refused_naming_the_key(tmp_path):
     text = A1_ADVERSARY.read_text().replace('"../', f'"{A1_ADVERSARY.parent.resolve()}/../')
     for old, new, key in [('outputs = ["base_force_x", "base_force_y"]', 'outputs = ["base_force_q"]', "base_force_q"),
                           ("[task]", "[task]\nkp = 30.0", "kp"),
-                          ("rate_hz = 50.0", "rate_hz = 7.0", "rate_hz"),
+                          ("rate_hz = 10.0", "rate_hz = 7.0", "rate_hz"),
                           ("envelope_scale = 1.0", 'envelope_scale = 1.0\noutput_range = { base_force_z = [0, 1] }',
                            "output_range")]:
         bad = tmp_path / "bad.toml"
+        assert old in text
         bad.write_text(text.replace(old, new, 1))
         with pytest.raises(ConfigError, match=key):
             load_adversary_config(bad)
 
 
 def test_the_environment_holds_the_attack_inside_the_envelope(tmp_path):
-    cfg = tiny_config(tmp_path, output_range={"base_force_y": (0.0, 1.0)})
+    cfg = tiny_config(tmp_path, output_range={"base_force_y": (0.0, 1.0)}, rate_hz=50.0)   # one tick a step
     env = AdversaryEnv(cfg, num_envs=16)
     limit = cfg.robot.attack.base_force_max_n
     rng = np.random.default_rng(0)
