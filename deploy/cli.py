@@ -12,7 +12,11 @@ from bus.errors import LocokitError
 COMMANDS = {
     "run": ("deploy.commands.run", "the daemon: run a robot config in lockstep or real time"),
     "sim": ("deploy.commands.sim", "the MuJoCo bridge as its own real-time process on the bus"),
+    "emulate-can": ("deploy.commands.emulate_can", "the CAN emulator: MuJoCo behind MIT-mode motors on CAN buses"),
     "train-policy": ("deploy.commands.train_policy", "train a walking policy with PPO and export it"),
+    "train-adversary": ("deploy.commands.train_adversary", "train an adversary (PPO + Lipschitz) against a policy"),
+    "eval-adversary": ("deploy.commands.eval_adversary", "an adversary on its training physics: falls, smoothness"),
+    "robustify": ("deploy.commands.robustify", "finetune a policy against a frozen adversary and export it"),
     "export-policy": ("deploy.commands.export_policy", "export a training checkpoint with its contract"),
     "eval-policy": ("deploy.commands.eval_policy", "walk, tracking and push trials of a policy in the daemon"),
     "eval-estimator": ("deploy.commands.eval_estimator", "the ekf estimate against the sim's truth while walking"),
@@ -24,6 +28,7 @@ COMMANDS = {
     "replay": ("deploy.commands.replay", "re-run a logged run in lockstep simulation, to a new log"),
     "record": ("deploy.commands.record", "record every message on a robot's bus to MCAP (its own process)"),
     "log": ("deploy.commands.log", "log info (topics, events) and log recover (a cut MCAP made valid)"),
+    "imu-driver": ("deploy.commands.imu_driver", "a serial MIP IMU published as ImuSample on the bus"),
 }
 
 

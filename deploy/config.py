@@ -13,12 +13,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from attacker.envelope import EnvelopeConfig
 from bus.errors import ConfigError
 from bus.records import build
 from bus.zenoh_transport import ZenohConfig
 from deploy.watchdog import WatchdogConfig
 from estimator.leg_odometry import EstimatorConfig
+from hw_bridge.config import CanConfig, check_against_robot
 from sim_bridge.bridge import SimConfig
 from sim_bridge.imu import ImuNoise
 from sim_bridge.model import ModelSpec
@@ -122,8 +125,9 @@ class DaemonConfig:
 
 @dataclass(frozen=True, slots=True)
 class BridgeConfig:
-    kind: Literal["mujoco"] = "mujoco"
-    # real time: "separate" talks to `locokit sim` over the bus; "inline" runs it in the daemon
+    kind: Literal["mujoco", "can"] = "mujoco"   # "can": MIT-mode actuators on CAN, the [can] section (hardware.md)
+    # real time: "separate" talks to `locokit sim` over the bus; "inline" runs it in the daemon (a "can" bridge
+    # is always in the daemon's process)
     process: Literal["separate", "inline"] = "separate"
 
 
@@ -150,6 +154,7 @@ class RunConfig:
     daemon: DaemonConfig
     bridge: BridgeConfig
     bus: BusConfig
+    can: CanConfig | None = None    # [can]: buses and motors of the CAN bridge and its emulator
 
     @property
     def policy_path(self) -> Path | None:
@@ -167,6 +172,7 @@ class _RunFile:
     daemon: DaemonConfig = field(default_factory=DaemonConfig)
     bridge: BridgeConfig = field(default_factory=BridgeConfig)
     bus: BusConfig = field(default_factory=BusConfig)
+    can: CanConfig | None = None
 
 
 def _plain(value: Any) -> Any:
@@ -176,6 +182,8 @@ def _plain(value: Any) -> Any:
         return [_plain(v) for v in value]
     if isinstance(value, Path):
         return str(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
     return value
 
 
@@ -194,6 +202,21 @@ def load_robot_config(path: Path) -> RobotConfig:
 
 
 SIM_BRIDGES = ("mujoco",)   # bridge kinds with no real robot behind them
+
+
+def _check_can(run: _RunFile, robot: RobotConfig, path: Path) -> None:
+    """A CAN bridge has a robot behind it: its [can] section must fit the URDF, and it has no ground truth."""
+    if run.can is None:
+        raise ConfigError(f"{path}: [bridge] kind = \"can\" needs a [can] section (buses, motors; docs/hardware.md)")
+    if run.daemon.estimator == "truth":
+        raise ConfigError(f'{path} [daemon] estimator: expected "ekf" with the can bridge (a robot has no ground '
+                          f'truth), got "truth"')
+    from estimator.kinematics import urdf_joint_limits
+    from sim_bridge.model import urdf_path
+
+    m = robot.model
+    lower, upper, effort = urdf_joint_limits(urdf_path(m.urdf_package, m.urdf_file), robot.joint_names)
+    check_against_robot(run.can, robot.joint_names, lower, upper, effort, str(path))
 
 
 def load_run_config(path: Path | str, *, policy: str | None = None, estimator: str | None = None,
@@ -225,8 +248,10 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
             robot = dataclasses.replace(robot, attack=robot.attack.scaled(attack_scale))
         except ValueError as exc:
             raise ConfigError(f"--attack-scale: {exc}") from None
+    if run.bridge.kind == "can":
+        _check_can(run, robot, path)
     cfg = RunConfig(path=path, robot_file=robot_file, robot_id=run.robot_id, robot=robot,
-                    daemon=run.daemon, bridge=run.bridge, bus=run.bus)
+                    daemon=run.daemon, bridge=run.bridge, bus=run.bus, can=run.can)
     if cfg.policy_path is not None and not cfg.policy_path.is_file():
         raise ConfigError(f"{path} [daemon] policy: no such contract file {cfg.policy_path}")
     return cfg

@@ -448,6 +448,9 @@ class Daemon:
                 self.stack.estimator.reset()  # a diverged estimate is not carried past the operator's reset
             if self.watchdog is not None and what == "reset":
                 self.watchdog.reset()
+            reset_faults = getattr(self.stack.bridge, "reset_faults", None)   # a bridge that latches its faults
+            if reset_faults is not None and what == "reset":
+                reset_faults()
         kind = "reset" if what == "reset" else "mode"
         self._event(Event(t=t, tick=self.tick_count, kind=kind, rule=tr.new, detail=f"{tr.old} -> {tr.new}: {cause}"))
 

@@ -11,6 +11,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from bus.errors import ConfigError
 from deploy.config import RunConfig
 from deploy.daemon import Daemon
 from deploy.mcap_log import McapRecorder
@@ -42,8 +43,13 @@ def log_metadata(cfg: RunConfig, *, seed: int, lockstep: bool, mode: str,
 def make_attack(cfg: RunConfig, spec: str, options: dict[str, str] | None = None):
     """An attack source sized by the robot's envelope, proposing every tick (`--attack`)."""
     from attacker.sources import make_source
+    from deploy.config import SIM_BRIDGES
 
-    return make_source(spec, cfg.robot.attack, period_s=cfg.daemon.control_period_s, **(options or {}))
+    source = make_source(spec, cfg.robot.attack, period_s=cfg.daemon.control_period_s, **(options or {}))
+    if "perturbation" in source.spaces and cfg.bridge.kind not in SIM_BRIDGES:
+        raise ConfigError(f"--attack {spec}: a perturbation attack (forces on the robot) exists only in simulation; "
+                          f"the {cfg.bridge.kind} bridge refuses it")
+    return source
 
 
 def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int = 0,

@@ -12,11 +12,11 @@ import numpy as np
 
 from bus.errors import ConfigError
 from deploy.clock import CLOCKS
-from deploy.config import RunConfig
+from deploy.config import SIM_BRIDGES, RunConfig
 from deploy.daemon import Stack
 from deploy.rt_publisher import InlinePublisher, ThreadedPublisher
 
-BRIDGES = {"mujoco": "sim_bridge.bridge:MujocoBridge"}
+BRIDGES = {"mujoco": "sim_bridge.bridge:MujocoBridge", "can": "hw_bridge.bridge:CanBridge"}
 TRANSPORTS = {"inproc": "bus.inproc:InProcessTransport", "zenoh": "bus.zenoh_transport:ZenohTransport"}
 
 
@@ -44,6 +44,20 @@ def make_mujoco_bridge(cfg: RunConfig, seed: int, initial_joint_angles: Mapping[
     if initial_joint_angles is not None:
         sim = dataclasses.replace(sim, initial_joint_angles=dict(initial_joint_angles))
     return bridge_cls(built, sim, np.random.default_rng(seed))
+
+
+def make_can_bridge(cfg: RunConfig, transport):
+    """The CAN bridge on the [can] section, and its IMU source (the caller closes both: the bridge first)."""
+    from estimator.kinematics import urdf_joint_limits
+    from hw_bridge.imu_config import make_imu_source
+    from sim_bridge.model import urdf_path
+
+    bridge_cls = resolve(BRIDGES, "bridge", cfg.bridge.kind)
+    m = cfg.robot.model
+    lower, upper, _ = urdf_joint_limits(urdf_path(m.urdf_package, m.urdf_file), cfg.robot.joint_names)
+    imu = make_imu_source(cfg.can.imu, transport, cfg.robot_id)
+    return bridge_cls(cfg.can, cfg.robot.joint_names, lower, upper, cfg.robot.damp.kd, imu,
+                      period_s=cfg.daemon.control_period_s), imu
 
 
 def make_estimator(cfg: RunConfig):
@@ -92,7 +106,11 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int,
         torch.set_num_threads(1)  # one core for the tick; determinism across runs
 
         policy = load_policy(cfg.policy_path, cfg.robot.joint_names, cfg.daemon.control_period_s)
-    inline = lockstep or cfg.bridge.process == "inline"
+    simulated = cfg.bridge.kind in SIM_BRIDGES
+    if lockstep and not simulated:
+        raise ConfigError(f"--lockstep: simulated time needs a simulator; the {cfg.bridge.kind} bridge drives a robot "
+                          "on the wall clock")
+    inline = lockstep or cfg.bridge.process == "inline" or not simulated   # a hardware bridge is in this process
     transport_cls = resolve(TRANSPORTS, "bus", "inproc" if lockstep else cfg.bus.kind)
     transport = transport_cls() if lockstep else transport_cls(cfg.bus.daemon)
     estimator = make_estimator(cfg)
@@ -103,7 +121,10 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int,
         # Lockstep publishes in line, so a run's log is in tick order and reproducible.
         stack.monitor = (InlinePublisher if lockstep else ThreadedPublisher)(transport)
         stack.closers.append(stack.monitor.close)
-        if inline:
+        if not simulated:
+            bridge, imu = make_can_bridge(cfg, transport)
+            stack.closers.append(imu.close)
+        elif inline:
             bridge = make_mujoco_bridge(cfg, seed, initial_joint_angles)
         else:
             from deploy.bus_bridge import BusBridge
@@ -115,13 +136,13 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int,
         stack.closers.append(bridge.close)
         bridge.activate()
         stack.bridge = bridge
-        stack.truth = bridge  # both sim bridges serve ground truth; the CAN bridge will not
+        stack.truth = bridge if simulated else None  # both sim bridges serve ground truth; a robot has none
         if estimator is None and getattr(bridge, "ground_truth", None) is None:
             raise ConfigError(f'[daemon] estimator = "truth" needs a simulator\'s ground truth, and the '
                               f'{cfg.bridge.kind} bridge has none: use estimator = "ekf"')
         # The clock starts last, so an inline bridge's physics starts with the first tick.
         stack.clock = resolve(CLOCKS, "clock", "sim" if lockstep else "wall")()
-        if inline:
+        if inline and simulated:
             stack.clock.on_advance(bridge.advance_to)
     except BaseException:
         stack.close()

@@ -91,9 +91,16 @@ def test_bridge_lifecycle_reads_before_activate_and_refuses_writes(kind):
     from deploy.config import load_run_config
     from deploy.stack import make_mujoco_bridge
 
-    cfg = load_run_config("configs/a1_sim.toml")
-    cfg = dataclasses.replace(cfg, bridge=dataclasses.replace(cfg.bridge, kind=kind))
-    bridge = make_mujoco_bridge(cfg, seed=0)
+    done = None
+    if kind == "can":   # the CAN bridge on the in-process emulator (python-can `virtual` buses)
+        from tests.hw_bridge.rig import Rig
+
+        rig = Rig(shutdown_damping_s=0.05)
+        cfg, bridge, done = rig.cfg, rig.bridge, rig.emulator.stop
+    else:
+        cfg = load_run_config("configs/a1_sim.toml")
+        cfg = dataclasses.replace(cfg, bridge=dataclasses.replace(cfg.bridge, kind=kind))
+        bridge = make_mujoco_bridge(cfg, seed=0)
     with pytest.raises(BridgeError, match="before open"):
         bridge.read()
     bridge.open()
@@ -107,3 +114,5 @@ def test_bridge_lifecycle_reads_before_activate_and_refuses_writes(kind):
     assert applied.joint_names == frame.joint_names  # returned in the robot's order, as applied
     bridge.close()
     bridge.close()
+    if done is not None:
+        done()

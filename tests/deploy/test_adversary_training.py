@@ -107,7 +107,7 @@ def tiny_run(tmp_path_factory):
 
 
 def test_a_tiny_training_run_improves_the_adversarys_reward(tiny_run):
-    cfg, result = tiny_run
+    _, result = tiny_run
     lines = [json.loads(line) for line in (result.run_dir / "progress.jsonl").open()]
     assert len(lines) == 20 and {"success_rate", "time_to_fall_s", "lipschitz_bound", "mean_abs_delta"} <= set(lines[0])
     rewards = np.array([ln["mean_step_reward"] for ln in lines])

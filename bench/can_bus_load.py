@@ -1,0 +1,135 @@
+"""CAN bus load and command timing at 50 Hz: the CAN bridge against `locokit emulate-can` in another process.
+
+Figures: per bus, the wire time of every frame the bridge sent and received per second, as a share of
+the bus (load %), against the theoretical figure for the same traffic (per tick and motor: a state poll
+and a command of 8 bytes, two replies of 6; 135 / 115 bits with worst-case stuffing); the round trip
+of a read (the poll's first frame to the last reply); write(): the call to its last frame on a bus; the
+tick's start (read() called) to the last command frame, without a policy's compute; the emulator's
+physics rate against real time. The command-timing target (issue 9): all 12 commands out within 2 ms.
+
+    .venv/bin/python bench/can_bus_load.py [--duration 30]
+
+The buses are udp_multicast on this host (hop limit 0); the emulator runs MuJoCo at 1 kHz in Python.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bus.messages import JointCommand  # noqa: E402
+from bus.zenoh_transport import ZenohTransport  # noqa: E402
+from deploy.config import load_run_config  # noqa: E402
+from deploy.stack import make_can_bridge  # noqa: E402
+from hw_bridge.motor_bus import frame_bits  # noqa: E402
+
+PERIOD_S = 0.02
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config(folder: Path) -> Path:
+    text = (ROOT / "configs" / "a1_hw.toml").read_text()
+    text = text.replace('robot = "robots/', f'robot = "{ROOT / "configs" / "robots"}/')
+    text = text.replace('policy = "policies/', f'policy = "{ROOT / "configs" / "policies"}/')
+    text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{_free_port()}")
+    text = re.sub(r"udp_port = \d+", lambda _: f"udp_port = {_free_port()}", text)
+    path = folder / "a1_hw.toml"
+    path.write_text(text)
+    return path
+
+
+def _pct(values: list[float]) -> str:
+    a = np.asarray(values) * 1e3
+    return f"p50 {np.percentile(a, 50):.3f} p99 {np.percentile(a, 99):.3f} max {a.max():.3f} ms"
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--duration", type=float, default=30.0, help="seconds of 50 Hz ticks (default 30)")
+    args = p.parse_args()
+    folder = Path(tempfile.mkdtemp(prefix="can_bus_load_"))
+    cfg_path = _config(folder)
+    cfg = load_run_config(cfg_path)
+    report_path = folder / "emu.json"
+    emu = subprocess.Popen([sys.executable, "-m", "deploy", "emulate-can", "--config", str(cfg_path), "--duration",
+                            str(args.duration + 30), "--report-json", str(report_path)], cwd=ROOT,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    transport = ZenohTransport(cfg.bus.daemon)
+    bridge, imu = make_can_bridge(cfg, transport)
+    names = cfg.robot.joint_names
+    n = len(names)
+    pose = np.array([cfg.robot.default_joint_angles[j] for j in names])
+    tick_to_last = []
+    try:
+        time.sleep(2.0)          # the emulator's start-up (imports, model)
+        bridge.open()
+        bridge.activate()
+        for k in range(50):      # warm-up: one second
+            bridge.read()
+            bridge.write(JointCommand(t=0.0, tick=k, joint_names=names, q_des=pose, dq_des=np.zeros(n),
+                                      kp=np.full(n, 60.0), kd=np.full(n, 2.0), tau_ff=np.zeros(n)))
+            time.sleep(PERIOD_S)
+        bridge.exchange_s.clear()
+        bridge.send_latency_s.clear()
+        before = {b: (c.sent_bits, c.received_bits, c.sent) for b, c in bridge.bus.counters.items()}
+        ticks = int(args.duration / PERIOD_S)
+        t0 = time.monotonic()
+        faults = 0
+        for k in range(ticks):
+            deadline = t0 + k * PERIOD_S
+            while time.monotonic() < deadline:
+                time.sleep(max(0.0, min(0.001, deadline - time.monotonic())))
+            start = time.monotonic()
+            faults += bool(bridge.read().bridge_fault)
+            bridge.write(JointCommand(t=0.0, tick=k, joint_names=names, q_des=pose, dq_des=np.zeros(n),
+                                      kp=np.full(n, 60.0), kd=np.full(n, 2.0), tau_ff=np.zeros(n)))
+            tick_to_last.append(time.monotonic() - start)
+        elapsed = time.monotonic() - t0
+        after = {b: (c.sent_bits, c.received_bits, c.sent) for b, c in bridge.bus.counters.items()}
+    finally:
+        bridge.close()
+        imu.close()
+        transport.close()
+        emu.terminate()
+        emu.wait(timeout=30)
+    print(f"can_bus_load: {ticks} ticks at 50 Hz over {elapsed:.1f} s, 4 buses x 3 motors at 1 Mbit/s; "
+          f"ticks with a bridge fault: {faults}")
+    per_motor_bits = 2 * frame_bits(8) + 2 * frame_bits(6)
+    for b, bus in cfg.can.buses.items():
+        motors = sum(1 for m in cfg.can.motors.values() if m.bus == b)
+        sent_bits = after[b][0] - before[b][0]
+        got_bits = after[b][1] - before[b][1]
+        load = (sent_bits + got_bits) / elapsed / bus.bitrate
+        theory = motors * per_motor_bits / PERIOD_S / bus.bitrate
+        print(f"bus_load_{b}: {load * 100:.2f} % (theory {theory * 100:.2f} %, ratio {load / theory:.3f}); "
+              f"{(after[b][2] - before[b][2]) / elapsed:.0f} frames/s sent")
+    print(f"read_round_trip: {_pct(bridge.exchange_s)}")
+    print(f"write_to_last_frame: {_pct(bridge.send_latency_s)}")
+    print(f"tick_start_to_last_command: {_pct(tick_to_last)} (read + write, no policy compute)")
+    if report_path.exists():
+        r = json.loads(report_path.read_text())
+        run_s = r["wall_time_s"] - (r["released_at_s"] or 0.0)
+        print(f"emulator_physics: {r['steps'] / run_s:.0f} steps/s at 1 kHz nominal, {r['real_time_factor']:.4f} x "
+              f"real time, {r['skipped_steps']} steps skipped")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

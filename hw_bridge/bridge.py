@@ -1,0 +1,357 @@
+"""The CAN hardware bridge: MIT-mode actuators on python-can buses, with the daemon's bridge lifecycle.
+
+`open()` brings the buses up and checks that every motor answers and stands within its expected
+range, without enabling any (else it refuses, listing what is wrong); `activate()` enters motor
+mode with a damping command at the measured pose (the daemon's stand mode then ramps to the
+default pose); `read()` asks every motor for its state (a repeat of its last command, which the
+firmware answers with its state from before it) and waits `reply_timeout_s` for the replies;
+`write()` converts, caps and sends the new command; `close()` damps for `shutdown_damping_s`, then
+exits motor mode, and can be called twice.
+
+Faults (a motor missing or late on `missed_replies` consecutive reads, two replies to one frame,
+a frame from an unexpected id, a bus error or bus-off, a stale IMU) are reported in the frame's
+`bridge_fault`, naming the motor and its bus, so the watchdog's `bridge_fault` rule damps and its
+trip event says which motor. The bridge latches the first fault too: it sends only damping until
+the operator's reset (`reset_faults()`, which the daemon calls on an accepted reset).
+
+Joint side and motor side (hw_bridge/config.py MotorConfig): q = dir·p/g + offset, dq = dir·v/g,
+tau = dir·t·g; kp, kd scale by 1/g² towards the motor. Arrays are in the robot's joint order.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+import warnings
+from collections.abc import Callable
+
+import numpy as np
+
+from bus.errors import BridgeError
+from bus.joint_order import JointOrder
+from bus.messages import JointCommand, SensorFrame
+from hw_bridge.config import CanConfig, startup_range
+from hw_bridge.imu_source import ImuSource
+from hw_bridge.mit_codec import ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, pack_command
+from hw_bridge.motor_bus import MotorBus, Reply
+
+log = logging.getLogger("locokit.can")
+STARTUP_REPLY_S = 0.02      # per start-up probe: a slow first answer is not yet a fault
+IMU_WAIT_S = 3.0            # open(): how long to wait for the IMU's first reading
+SEND_LATENCY_SAMPLES = 4096
+LATE_REPLY_S = 0.1          # a reply this much later than a frame given up for lost counts as a duplicate
+
+
+class CanBridge:
+    """One robot on CAN. Joint arrays in messages are keyed by URDF joint names."""
+
+    def __init__(self, config: CanConfig, joint_names: tuple[str, ...], lower_rad: np.ndarray,
+                 upper_rad: np.ndarray, damping_kd: float, imu: ImuSource, *,
+                 clock: Callable[[], float] = time.monotonic, period_s: float = 0.02,
+                 imu_wait_s: float = IMU_WAIT_S) -> None:
+        missing = [j for j in joint_names if j not in config.motors]
+        if missing:
+            raise BridgeError(f"[can.motors]: no motor for joints {missing}")
+        self.config = config
+        self.joint_names = tuple(joint_names)
+        self._clock = clock
+        self._imu = imu
+        self._period_s = period_s
+        self._imu_wait_s = imu_wait_s
+        self.damping_kd = float(damping_kd)
+        self.bus = MotorBus(config, clock)
+        m = [config.motors[j] for j in self.joint_names]
+        self._dir = np.array([x.direction for x in m], dtype=float)
+        self._gear = np.array([x.gear_ratio for x in m])
+        self._offset = np.array([x.zero_offset_rad for x in m])
+        self._cap = np.array([x.torque_limit_nm for x in m])
+        lim = [config.limits(j) for j in self.joint_names]
+        self._limits = lim
+        self._p_max = np.array([x.p_max for x in lim])
+        self._v_max = np.array([x.v_max for x in lim])
+        self._kp_max = np.array([x.kp_max for x in lim])
+        self._kd_max = np.array([x.kd_max for x in lim])
+        self._t_max = np.array([x.t_max for x in lim])
+        self._range = np.array([startup_range(config, j, lo, hi) for j, lo, hi in
+                                zip(self.joint_names, lower_rad, upper_rad, strict=True)])
+        self._order = JointOrder(self.joint_names)
+        n = len(self.joint_names)
+        self._p = np.full(n, math.nan)          # motor side, the newest reply of each motor
+        self._v = np.full(n, math.nan)
+        self._t = np.full(n, math.nan)
+        self._last_reply = np.full(n, -math.inf)
+        self._misses = np.zeros(n, dtype=int)
+        self._outstanding = np.zeros(n, dtype=int)   # frames sent minus replies received, per motor
+        self._gave_up_at = np.full(n, -math.inf)      # when a frame's reply was last given up for lost
+        self._frames: dict[str, bytes] = {}           # what read() repeats: the last command of each motor
+        self._command_tick = -1
+        self._reads = 0
+        self._opened = False
+        self._active = False
+        self.latched = ""                      # the first fault, until reset_faults()
+        self.faults_seen = 0
+        self.send_latency_s: list[float] = []  # write(): from the call to the last frame sent
+        self.exchange_s: list[float] = []      # read(): from the poll's first frame to the last reply
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def open(self) -> None:
+        """Buses up; every motor must answer and stand within its expected range. No motor is enabled."""
+        if self._opened:
+            return
+        self.bus.open()
+        try:
+            problems = self._probe()
+            problems += self._wait_for_imu()
+        except BaseException:
+            self.bus.close()
+            raise
+        if problems:
+            self.bus.close()
+            raise BridgeError("CAN start-up refused, no motor was enabled: " + "; ".join(problems))
+        self._frames = {j: EXIT_MOTOR_MODE for j in self.joint_names}
+        self._opened = True
+
+    def activate(self) -> None:
+        """Enter motor mode on every motor, holding a damping command at the measured pose."""
+        if not self._opened:
+            raise BridgeError("can bridge: activate() before open()")
+        if self._active:
+            return
+        self.bus.drain()
+        self.bus.take_replies()
+        self._send({j: ENTER_MOTOR_MODE for j in self.joint_names})
+        self.bus.receive(self._clock() + STARTUP_REPLY_S, self.joint_names)
+        replies = self.bus.take_replies()
+        silent = [self._name(j) for j in self.joint_names if not replies[j]]
+        self._take(replies)
+        if silent:
+            self._send({j: EXIT_MOTOR_MODE for j in self.joint_names})
+            raise BridgeError(f"CAN activate refused: no answer to enter motor mode from {silent}; "
+                              "sent exit motor mode to every motor")
+        self._active = True
+        q = self._joint_q()
+        n = len(self.joint_names)
+        self._send_command(q, np.zeros(n), np.zeros(n), np.full(n, self.damping_kd), np.zeros(n), q)
+
+    def close(self) -> None:
+        """Damp for `shutdown_damping_s`, exit motor mode on every motor, release the buses. Safe twice."""
+        if not self._opened:
+            return
+        try:
+            if self._active:
+                end = self._clock() + self.config.shutdown_damping_s
+                try:
+                    while self._clock() < end:
+                        self._damp_once()
+                        time.sleep(min(self._period_s, max(0.0, end - self._clock())))
+                finally:
+                    for _ in range(2):
+                        self._send({j: EXIT_MOTOR_MODE for j in self.joint_names})
+                        self.bus.receive(self._clock() + self.config.reply_timeout_s, self.joint_names)
+                        self.bus.take_replies()
+        finally:
+            self._active = False
+            self._opened = False
+            self.bus.close()
+
+    def __enter__(self) -> CanBridge:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "_opened", False):
+            warnings.warn("CanBridge was not closed: its motors may still be in motor mode", ResourceWarning,
+                          stacklevel=1)
+
+    # -- I/O -------------------------------------------------------------------------------
+    def read(self) -> SensorFrame:
+        if not self._opened:
+            raise BridgeError("can bridge: read() before open()")
+        faults = self._exchange()
+        reading = self._imu.latest()
+        if reading is None:
+            raise BridgeError("imu: no reading")
+        t_imu, quat, gyro, accel = reading
+        now = self._clock()
+        stale = self.config.imu.stale_timeout_s
+        if now - t_imu > stale:
+            faults.append(f"imu ({self.config.imu.source}): newest reading {(now - t_imu) * 1e3:.0f} ms old "
+                          f"(stale after {stale * 1e3:.0f} ms)")
+        if faults:
+            self.faults_seen += 1
+            if not self.latched:
+                self.latched = faults[0]
+                log.error("CAN fault, damping until the operator's reset: %s", faults[0])
+        self._reads += 1
+        return SensorFrame(
+            t=now, tick=self._reads, imu_quat=np.asarray(quat, dtype=float), gyro=np.asarray(gyro, dtype=float),
+            accel=np.asarray(accel, dtype=float), joint_names=self.joint_names, q=self._joint_q(),
+            dq=self._dir * self._v / self._gear, tau=self._dir * self._t * self._gear,
+            command_tick=self._command_tick, bridge_fault="; ".join(faults),
+        )
+
+    def write(self, cmd: JointCommand) -> JointCommand:
+        """Send a command (any joint order, by name); returns it as applied (capped, clamped), in robot order."""
+        t0 = self._clock()
+        if not self._active:
+            raise BridgeError("can bridge: write() before activate()")
+        try:
+            order = self._order.indices(cmd.joint_names)
+        except ValueError as exc:
+            raise BridgeError(f"joint command: {exc}") from None
+        fields = np.stack([cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff])[:, order]
+        if not np.all(np.isfinite(fields)):
+            raise BridgeError("joint command: non-finite value; the bridge keeps its last command")
+        q = self._joint_q()
+        if self.latched:   # a fault holds damping until the operator's reset, whatever is asked
+            n = len(q)
+            fields = np.stack([q, np.zeros(n), np.zeros(n), np.full(n, self.damping_kd), np.zeros(n)])
+        applied = self._send_command(*fields, q)
+        self._command_tick = int(cmd.tick)
+        self.send_latency_s.append(self._clock() - t0)
+        if len(self.send_latency_s) > SEND_LATENCY_SAMPLES:
+            del self.send_latency_s[: SEND_LATENCY_SAMPLES // 2]
+        return JointCommand(t=cmd.t, tick=cmd.tick, joint_names=self.joint_names, q_des=applied[0],
+                            dq_des=applied[1], kp=applied[2], kd=applied[3], tau_ff=applied[4])
+
+    def reset_faults(self) -> bool:
+        """The operator's reset: clears the latched fault if every motor answered on the last read."""
+        if self.latched and np.all(self._misses == 0):
+            log.warning("CAN fault cleared by the operator's reset: %s", self.latched)
+            self.latched = ""
+        return not self.latched
+
+    @property
+    def fault(self) -> str:
+        return self.latched
+
+    # -- internals -------------------------------------------------------------------------
+    def _name(self, joint: str) -> str:
+        m = self.config.motors[joint]
+        return f"motor {joint} (bus {m.bus}, id {m.can_id})"
+
+    def _joint_q(self) -> np.ndarray:
+        return self._dir * self._p / self._gear + self._offset
+
+    def _send(self, frames: dict[str, bytes]) -> float:
+        for j in frames:
+            self._outstanding[self._index(j)] += 1
+        return self.bus.send(frames)
+
+    def _index(self, joint: str) -> int:
+        return self.joint_names.index(joint)
+
+    def _take(self, replies: dict[str, list[Reply]]) -> None:
+        for i, j in enumerate(self.joint_names):
+            if replies[j]:
+                r = replies[j][-1]
+                self._p[i], self._v[i], self._t[i], self._last_reply[i] = r.p, r.v, r.t, r.rx_time
+                self._outstanding[i] -= len(replies[j])
+
+    def _probe(self) -> list[str]:
+        """Ask every motor for its state with exit-motor-mode frames (a no-op in rest mode)."""
+        answered: set[str] = set()
+        for _ in range(self.config.startup_attempts):
+            ask = {j: EXIT_MOTOR_MODE for j in self.joint_names if j not in answered}
+            if not ask:
+                break
+            self._send(ask)
+            self.bus.receive(self._clock() + STARTUP_REPLY_S, ask)
+            replies = self.bus.take_replies()
+            self._take(replies)
+            answered |= {j for j in ask if replies[j]}
+            for j in ask:
+                if not replies[j]:
+                    self._gave_up_at[self._index(j)] = self._clock()   # asked again: its late reply is no duplicate
+        problems = [f"{a.bus}: {a.detail}" for a in self.bus.take_anomalies()]
+        q = self._joint_q()
+        for i, j in enumerate(self.joint_names):
+            lo, hi = self._range[i]
+            if j not in answered:
+                problems.append(f"{self._name(j)}: no reply to {self.config.startup_attempts} probes")
+            elif not lo <= q[i] <= hi:
+                problems.append(f"{self._name(j)}: at {q[i]:+.3f} rad, expected within [{lo:+.3f}, {hi:+.3f}] rad "
+                                "(check its zero_offset_rad and direction, or move the joint)")
+        self._outstanding[:] = 0
+        return problems
+
+    def _wait_for_imu(self) -> list[str]:
+        end = self._clock() + self._imu_wait_s
+        while self._imu.latest() is None:
+            if self._clock() > end:
+                return [f"imu ({self.config.imu.source}): no reading within {self._imu_wait_s:g} s"]
+            time.sleep(0.005)
+        return []
+
+    def _exchange(self) -> list[str]:
+        """One state exchange: take what arrived since the last one, poll every motor, collect; the faults."""
+        cfg = self.config
+        self.bus.drain()
+        self._take(self.bus.take_replies())
+        t_poll = self._send(self._frames) if self._frames else self._clock()
+        deadline = t_poll + cfg.reply_timeout_s
+        self.bus.receive(deadline, self.joint_names)
+        replies = self.bus.take_replies()
+        self._take(replies)
+        self.exchange_s.append(self._clock() - t_poll)
+        if len(self.exchange_s) > SEND_LATENCY_SAMPLES:
+            del self.exchange_s[: SEND_LATENCY_SAMPLES // 2]
+        faults = []
+        now = self._clock()
+        for i, j in enumerate(self.joint_names):
+            if replies[j]:
+                self._misses[i] = 0
+            else:
+                self._misses[i] += 1
+                if self._misses[i] >= cfg.missed_replies:
+                    age = now - self._last_reply[i]
+                    faults.append(f"{self._name(j)}: no reply within the {cfg.reply_timeout_s * 1e3:.1f} ms reply "
+                                  f"timeout on {self._misses[i]} consecutive reads (last reply "
+                                  f"{age * 1e3:.0f} ms ago)")
+            if self._outstanding[i] < 0:
+                if now - self._gave_up_at[i] > LATE_REPLY_S:   # not the late reply of a frame given up for lost
+                    faults.append(f"{self._name(j)}: {-self._outstanding[i]} more replies than frames sent "
+                                  "(a duplicated reply: two motors with one id?)")
+                self._outstanding[i] = 0
+            if self._outstanding[i] > 2:   # older frames' replies are lost, not pending
+                self._outstanding[i] = 2
+                self._gave_up_at[i] = now
+        for a in self.bus.take_anomalies():
+            if a.kind == "malformed":
+                continue   # counted and dropped; the motor's missing reply is what trips, if it persists
+            where = self._name(a.joint) if a.joint else f"bus {a.bus}"
+            faults.append(f"{where}: {a.detail}")
+        return faults
+
+    def _damp_once(self) -> None:
+        self.bus.drain()
+        self._take(self.bus.take_replies())
+        q = self._joint_q()
+        n = len(q)
+        self._send_command(q, np.zeros(n), np.zeros(n), np.full(n, self.damping_kd), np.zeros(n), q)
+
+    def _send_command(self, q_des, dq_des, kp, kd, tau_ff, q) -> np.ndarray:
+        """Cap, convert to motor units, clamp to each actuator's range, pack, send; returns the joint-side
+        command as applied (5, n)."""
+        kp = np.maximum(kp, 0.0)
+        kd = np.maximum(kd, 0.0)
+        tau_ff = np.clip(tau_ff, -self._cap, self._cap)
+        # The spring's share of the torque cap: |kp (q_des - q)| <= cap - |tau_ff| at the measured pose.
+        reach = np.where(kp > 0, (self._cap - np.abs(tau_ff)) / np.maximum(kp, 1e-12), np.inf)
+        known = np.isfinite(q)
+        q_des = np.where(known, np.clip(q_des, q - reach, q + reach), q_des)
+        g, d = self._gear, self._dir
+        p_m = np.clip(d * (q_des - self._offset) * g, -self._p_max, self._p_max)
+        v_m = np.clip(d * dq_des * g, -self._v_max, self._v_max)
+        kp_m = np.clip(kp / g**2, 0.0, self._kp_max)
+        kd_m = np.clip(kd / g**2, 0.0, self._kd_max)
+        t_m = np.clip(d * tau_ff / g, -self._t_max, self._t_max)
+        frames = {j: pack_command(self._limits[i], p_m[i], v_m[i], kp_m[i], kd_m[i], t_m[i])
+                  for i, j in enumerate(self.joint_names)}
+        self._send(frames)
+        self._frames = frames
+        return np.stack([d * p_m / g + self._offset, d * v_m / g, kp_m * g**2, kd_m * g**2, d * t_m * g])

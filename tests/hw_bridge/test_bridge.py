@@ -1,0 +1,196 @@
+"""The CAN bridge against the in-process emulator: start-up checks and refusals, commands, shutdown."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from bus.errors import BridgeError, ConfigError
+from bus.messages import JointCommand
+from hw_bridge.fault_injection import InjectedFault
+from hw_bridge.imu_source import ManualImu
+from hw_bridge.mit_codec import EXIT_MOTOR_MODE, special_frame, unpack_command
+from tests.hw_bridge.rig import Rig, eventually, make_bridge, virtual_config
+
+
+@pytest.fixture
+def rig():
+    r = Rig()
+    yield r
+    r.close()
+
+
+def _command(rig, tick, kp=60.0, kd=2.0, q=None):
+    names = rig.cfg.robot.joint_names
+    n = len(names)
+    return JointCommand(t=0.0, tick=tick, joint_names=names, q_des=rig.default_q() if q is None else q,
+                        dq_des=np.zeros(n), kp=np.full(n, kp), kd=np.full(n, kd), tau_ff=np.zeros(n))
+
+
+def test_open_reads_every_motor_at_the_spawn_pose_without_enabling_any(rig):
+    rig.bridge.open()
+    frame = rig.bridge.read()
+    assert frame.bridge_fault == ""
+    # direction, zero offset and gear ratio undone: the joint angles, to within one position step (0.2 mrad)
+    np.testing.assert_allclose(frame.q, rig.default_q(), atol=1e-3)
+    assert eventually(lambda: not any(fw.motor_mode for fw in rig.emulator.firmware.values()))
+
+
+def test_a_silent_motor_refuses_start_up_before_any_motor_is_enabled():
+    rig = Rig(faults=[InjectedFault("silent", "FR_calf_joint")])
+    try:
+        with pytest.raises(BridgeError, match=r"no motor was enabled: motor FR_calf_joint \(bus leg_fr, id 3\): no "
+                                              r"reply to 3 probes"):
+            rig.bridge.open()
+        assert sum(fw.entered for fw in rig.emulator.firmware.values()) == 0
+        rig.bridge.close()   # nothing to close: safe
+    finally:
+        rig.emulator.stop()
+
+
+def test_start_up_lists_every_motor_out_of_its_range():
+    rig = Rig()
+    cfg = rig.cfg
+    motors = dict(cfg.can.motors)
+    for j in ("FL_hip_joint", "RR_thigh_joint"):   # expected ranges that exclude the pose the robot is in
+        motors[j] = dataclasses.replace(motors[j], startup_range_rad=(1.5, 2.0))
+    can = dataclasses.replace(cfg.can, motors=motors)
+    bridge = make_bridge(dataclasses.replace(cfg, can=can), rig.imu, imu_wait_s=1.0)
+    try:
+        with pytest.raises(BridgeError) as err:
+            bridge.open()
+        text = str(err.value)
+        assert "motor FL_hip_joint (bus leg_fl, id 1): at +0.100 rad, expected within [+1.500, +2.000]" in text
+        assert "motor RR_thigh_joint (bus leg_rr, id 2): at +1.000 rad" in text
+        assert sum(fw.entered for fw in rig.emulator.firmware.values()) == 0
+    finally:
+        rig.close()
+
+
+def test_start_up_without_an_imu_reading_is_refused():
+    cfg = virtual_config()
+    from hw_bridge.emulator import CanEmulator
+
+    emulator = CanEmulator(cfg).start()   # publishes its IMU nowhere
+    bridge = make_bridge(cfg, ManualImu(), imu_wait_s=0.2)
+    try:
+        with pytest.raises(BridgeError, match=r"imu \(bus\): no reading within 0.2 s"):
+            bridge.open()
+    finally:
+        emulator.stop()
+
+
+def test_activate_enters_motor_mode_with_damping_then_commands_hold_the_pose(rig):
+    rig.bridge.open()
+    rig.bridge.activate()
+    fws = rig.emulator.firmware.values()
+    assert all(fw.motor_mode for fw in fws)
+    assert eventually(lambda: all(fw.setpoint[2] == 0.0 and fw.setpoint[3] > 0 for fw in fws))   # kp 0, kd > 0
+    applied = None
+    for k in range(50):
+        frame = rig.bridge.read()
+        assert frame.bridge_fault == ""
+        applied = rig.bridge.write(_command(rig, k))
+    np.testing.assert_allclose(applied.kp, 60.0, rtol=2e-3)
+    frame = rig.bridge.read()
+    assert np.max(np.abs(frame.q - rig.default_q())) < 0.15   # standing at kp 60 (calves sag ~0.07 rad)
+    assert frame.command_tick == 49
+
+
+def test_the_torque_cap_limits_the_spring_and_the_feed_forward(rig):
+    rig.bridge.open()
+    rig.bridge.activate()
+    q = rig.bridge.read().q
+    far = q + 5.0   # kp 60 x 5 rad would ask 300 N·m
+    cmd = dataclasses.replace(_command(rig, 0, q=far), tau_ff=np.full(12, 100.0))
+    applied = rig.bridge.write(cmd)
+    cap = 33.5
+    np.testing.assert_array_less(np.abs(applied.tau_ff), cap + 0.05)
+    spring = np.abs(applied.kp * (applied.q_des - q)) + np.abs(applied.tau_ff)
+    assert np.all(spring <= cap + 0.1)
+
+
+def test_a_non_finite_command_is_refused(rig):
+    rig.bridge.open()
+    rig.bridge.activate()
+    cmd = _command(rig, 0)
+    cmd.q_des[3] = np.nan
+    with pytest.raises(BridgeError, match="non-finite"):
+        rig.bridge.write(cmd)
+
+
+def test_close_damps_then_exits_motor_mode_and_can_be_called_twice(rig):
+    rig.bridge.open()
+    rig.bridge.activate()
+    rig.bridge.read()
+    rig.bridge.write(_command(rig, 0))
+    sent: list[tuple[str, bytes]] = []
+    original = rig.bridge.bus.send
+
+    def spy(frames):
+        sent.extend(frames.items())
+        return original(frames)
+
+    rig.bridge.bus.send = spy
+    rig.bridge.close()
+    rig.bridge.close()
+    kinds = [special_frame(data) or "command" for _, data in sent]
+    first_exit = kinds.index("exit_motor_mode")
+    assert first_exit >= 12 * 10   # ~1 s of damping at 50 Hz before the motors are released
+    for joint, data in sent[:first_exit]:
+        _, _, kp, kd, _ = unpack_command(rig.cfg.can.limits(joint), data)
+        assert kp == 0.0 and kd > 0.0
+    assert {j for j, data in sent[first_exit:] if data == EXIT_MOTOR_MODE} == set(rig.cfg.robot.joint_names)
+    assert eventually(lambda: not any(fw.motor_mode for fw in rig.emulator.firmware.values()))
+
+
+def test_an_exception_inside_the_bridge_context_still_exits_motor_mode():
+    rig = Rig(shutdown_damping_s=0.1)
+    try:
+        with pytest.raises(RuntimeError), rig.bridge:
+            rig.bridge.activate()
+            raise RuntimeError("the policy crashed")
+        assert eventually(lambda: not any(fw.motor_mode for fw in rig.emulator.firmware.values()))
+    finally:
+        rig.close()
+
+
+def test_config_errors_name_the_key_expected_and_got(tmp_path):
+    from tests.hw_bridge.rig import ROOT
+
+    text = (ROOT / "configs" / "a1_hw.toml").read_text()
+    text = text.replace('robot = "robots/', f'robot = "{ROOT / "configs" / "robots"}/').replace(
+        'policy = "policies/', f'policy = "{ROOT / "configs" / "policies"}/')
+    from deploy.config import load_run_config
+
+    cases = {
+        'bus = "leg_fr"\ncan_id = 2': "motors.FR_thigh_joint.bus",   # unchanged: sanity of the replace below
+        "can_id = 3\nactuator = \"ak80_9\"\ndirection = -1": "can_id",
+    }
+    del cases
+    bad = text.replace('[can.motors.FL_calf_joint]\nbus = "leg_fl"\ncan_id = 3',
+                       '[can.motors.FL_calf_joint]\nbus = "leg_fl"\ncan_id = 2')
+    (tmp_path / "a.toml").write_text(bad)
+    with pytest.raises(ConfigError, match=r"motors.FL_calf_joint.can_id: expected an id unique on bus 'leg_fl', "
+                                          r"got 2 \(also FL_thigh_joint\)"):
+        load_run_config(tmp_path / "a.toml")
+    bad = text.replace("[can.motors.RL_calf_joint]", "[can.motors.RL_knee_joint]")
+    (tmp_path / "b.toml").write_text(bad)
+    with pytest.raises(ConfigError, match=r"missing \['RL_calf_joint'\], not URDF joints \['RL_knee_joint'\]"):
+        load_run_config(tmp_path / "b.toml")
+    bad = text.replace('actuator = "ak80_9"\ndirection = 1\ngear_ratio = 2.0', 'actuator = "dm_j4310"\ndirection = 1\n'
+                       'gear_ratio = 2.0', 1)
+    (tmp_path / "c.toml").write_text(bad)
+    with pytest.raises(ConfigError, match=r"torque_limit_nm: expected <= 20 N·m \(the dm_j4310's ±10 N·m x gear_ratio"):
+        load_run_config(tmp_path / "c.toml")
+    bad = text.replace('estimator = "ekf"', 'estimator = "truth"')
+    (tmp_path / "d.toml").write_text(bad)
+    with pytest.raises(ConfigError, match='estimator: expected "ekf" with the can bridge'):
+        load_run_config(tmp_path / "d.toml")
+    (tmp_path / "e.toml").write_text(text)
+    with pytest.raises(ConfigError, match="watchdog off is for simulation only"):
+        load_run_config(tmp_path / "e.toml", watchdog="off")
+    with pytest.raises(ConfigError, match="above 1 exceeds the robot's envelope"):
+        load_run_config(tmp_path / "e.toml", attack_scale=2.0)

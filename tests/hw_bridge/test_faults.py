@@ -1,0 +1,166 @@
+"""Every injected fault ends in damping within two ticks of its detection rule, naming the motor or bus;
+the operator's reset is refused while the cause persists and clears the bridge's latch once it is gone.
+
+The daemon runs on the wall clock (in-process bus, ekf estimator, stand mode) against the in-process
+emulator on `virtual` buses; the fault starts at a known tick and the trip event is looked up.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from bus import topics
+from bus.inproc import InProcessTransport
+from bus.messages import Event, ModeRequest
+from deploy.clock import WallClock
+from deploy.daemon import Daemon, Stack
+from deploy.rt_publisher import InlinePublisher
+from deploy.stack import make_estimator, make_watchdog
+from hw_bridge.fault_injection import InjectedFault
+from tests.hw_bridge.rig import Rig, eventually
+
+PERIOD = 0.02
+
+
+class Run:
+    """A rig with the daemon on it; `ticks(n)` runs n ticks; events are collected."""
+
+    def __init__(self, **can_overrides) -> None:
+        self.rig = Rig(**({"shutdown_damping_s": 0.05} | can_overrides))
+        cfg = self.rig.cfg
+        self.transport = InProcessTransport()
+        self.events: list[Event] = []
+        self.transport.subscribe(topics.key(cfg.robot_id, "events"), Event, "all").listener = self.events.append
+        self.rig.bridge.open()
+        self.rig.bridge.activate()
+        stack = Stack(bridge=self.rig.bridge, clock=WallClock(), transport=self.transport, truth=None, policy=None,
+                      estimator=make_estimator(cfg), publish_inputs=True, lockstep=False,
+                      watchdog=make_watchdog(cfg))
+        stack.monitor = InlinePublisher(self.transport)
+        self.daemon = Daemon(cfg, stack, target_mode="stand")
+
+    def ticks(self, n: int) -> None:
+        self.daemon.run(n * PERIOD)
+
+    def trips(self) -> list[Event]:
+        return [e for e in self.events if e.kind == "trip"]
+
+    def damped_on_the_motors(self, unreachable: tuple[str, ...] = ()) -> bool:
+        """Every motor acts on damping (kp 0, kd > 0); one the bridge cannot reach (dead, or on a bus that is off)
+        at least on no stiffness (limp on its firmware timeout)."""
+        emu = self.rig.emulator
+        now = emu._now()
+        return all(sp[2] == 0.0 and (sp[3] > 0 or j in unreachable)
+                   for j, sp in ((j, fw.effective(now)) for j, fw in emu.firmware.items()))
+
+    def close(self) -> None:
+        self.rig.close()
+        self.transport.close()
+
+
+@pytest.fixture
+def run():
+    r = Run()
+    yield r
+    r.close()
+
+
+CASES = [
+    # (fault, what the trip names, ticks from onset to the detection rule firing)
+    (InjectedFault("drop", "FR_calf_joint", 0.0), "motor FR_calf_joint (bus leg_fr, id 3): no reply", 2),
+    (InjectedFault("delay", "FL_thigh_joint", 0.0, param=30.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
+     2),
+    (InjectedFault("corrupt", "RR_hip_joint", 0.0), "motor RR_hip_joint (bus leg_rr, id 1): no reply", 2),
+    (InjectedFault("silent", "RL_thigh_joint", 0.0), "motor RL_thigh_joint (bus leg_rl, id 2): no reply", 2),
+    (InjectedFault("duplicate", "FR_hip_joint", 0.0), "motor FR_hip_joint (bus leg_fr, id 1): ", 1),
+    (InjectedFault("wrong_id", "FL_calf_joint", 0.0, param=9.0), "bus leg_fl: a reply from motor id 9", 1),
+    (InjectedFault("busoff", "leg_rr", 0.0), "bus leg_rr: bus-off", 1),
+]
+
+
+@pytest.mark.parametrize(("fault", "named", "rule_ticks"), CASES, ids=[c[0].kind for c in CASES])
+def test_an_injected_fault_damps_within_two_ticks_naming_the_motor(run, fault, named, rule_ticks):
+    run.ticks(10)
+    assert run.trips() == [] and run.daemon.mode == "stand", run.trips()   # (a loaded host can be slower than 10 ms)
+    since = run.rig.emulator.since_enabled()
+    onset_tick = run.daemon.tick_count
+    run.rig.emulator.inject(dataclasses.replace(fault, start_s=since))
+    run.ticks(8)
+    trips = run.trips()
+    assert trips, f"no trip after {fault}"
+    trip = trips[0]
+    assert trip.rule == "bridge_fault" and named in trip.detail
+    if fault.kind == "duplicate":
+        assert "more replies than frames sent (a duplicated reply" in trip.detail
+    # The rule fires on the `rule_ticks`-th tick that sees the fault; the daemon damps in that same tick.
+    assert trip.tick - onset_tick <= rule_ticks + 1
+    assert run.daemon.mode == "damp"
+    assert run.rig.bridge.latched
+    motors = run.rig.cfg.can.motors
+    unreachable = tuple(j for j in motors if fault.target in (j, motors[j].bus) and fault.kind in ("silent", "busoff"))
+    assert eventually(lambda: run.damped_on_the_motors(unreachable))
+
+
+def test_reset_is_refused_while_the_motor_is_silent_and_clears_the_latch_once_it_answers(run):
+    run.ticks(10)
+    since = run.rig.emulator.since_enabled()
+    run.rig.emulator.inject(InjectedFault("silent", "RR_calf_joint", since))
+    run.ticks(5)
+    assert run.daemon.mode == "damp"
+    key = topics.key(run.rig.cfg.robot_id, "mode")
+    run.transport.publish(key, ModeRequest(t=0.0, tick=0, mode="reset", source="test"))
+    run.ticks(2)
+    refused = [e for e in run.events if e.kind == "refused" and e.rule == "reset"]
+    assert refused and "RR_calf_joint" in refused[0].detail
+    assert run.daemon.mode == "damp" and run.rig.bridge.latched
+    run.rig.emulator.clear_faults()   # the motor answers again
+    run.ticks(3)
+    assert run.rig.bridge.latched     # still damping: it needs the operator
+    run.transport.publish(key, ModeRequest(t=0.0, tick=0, mode="reset", source="test"))
+    run.ticks(2)
+    assert run.daemon.mode == "idle" and not run.rig.bridge.latched
+    run.transport.publish(key, ModeRequest(t=0.0, tick=0, mode="stand", source="test"))
+    run.ticks(10)
+    assert run.daemon.mode == "stand"
+    assert eventually(lambda: all(fw.setpoint[2] > 0 for fw in run.rig.emulator.firmware.values()))
+
+
+def test_a_latched_fault_sends_only_damping_whatever_is_asked(run):
+    run.ticks(5)
+    run.rig.emulator.inject(InjectedFault("duplicate", "FR_hip_joint", run.rig.emulator.since_enabled()))
+    run.ticks(3)
+    run.rig.emulator.clear_faults()
+    bridge = run.rig.bridge
+    assert bridge.latched
+    cmd = run.daemon._joint_command(0.0, np.zeros(12), np.zeros(12), np.full(12, 60.0), np.full(12, 2.0))
+    applied = bridge.write(cmd)
+    assert np.all(applied.kp == 0.0) and np.all(applied.kd > 0.0)
+
+
+def test_a_malformed_frame_is_counted_and_dropped_without_a_fault(run):
+    import can
+
+    run.ticks(5)
+    bus = run.rig.emulator._buses["leg_fr"]
+    bus.send(can.Message(arbitration_id=0, data=b"\x01\x02", is_extended_id=False))
+    run.ticks(3)
+    assert run.rig.bridge.bus.counters["leg_fr"].malformed == 1
+    assert run.trips() == [] and run.daemon.mode == "stand"
+
+
+def test_ctrl_c_in_the_daemon_damps_and_close_exits_motor_mode(run):
+    run.ticks(5)
+
+    def interrupt(now: float) -> None:
+        raise KeyboardInterrupt
+
+    run.daemon.stack.clock.on_advance(interrupt)
+    summary = run.daemon.run(1.0)
+    assert summary["ticks"] <= 6
+    assert any(e.kind == "mode" and e.rule == "damp" and "SIGINT" in e.detail for e in run.events)
+    assert eventually(run.damped_on_the_motors)
+    run.rig.bridge.close()
+    assert eventually(lambda: not any(fw.motor_mode for fw in run.rig.emulator.firmware.values()))
