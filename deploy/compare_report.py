@@ -57,6 +57,36 @@ def plot_base(out_dir: Path, t_rel: np.ndarray, base_a: np.ndarray, base_b: np.n
                         out_dir / "base.png")
 
 
+def plot_lag(out_dir: Path, t_rel: np.ndarray, shift_s: np.ndarray, r: np.ndarray) -> Path:
+    """lag.png: the windowed alignment's shift of B against A (ms) and each window's pooled r, over time."""
+    fig, (ax, ax_r) = plt.subplots(2, 1, figsize=(8.0, 4.0), sharex=True)
+    ax.plot(t_rel, shift_s * 1e3, marker=".", lw=0.8)
+    ax.set_ylabel("shift B−A (ms)", fontsize=8)
+    ax.set_title("windowed alignment: the tracked shift (phase drift removed from the metrics)", fontsize=9)
+    ax_r.plot(t_rel, r, marker=".", lw=0.8, color="C1")
+    ax_r.set_ylabel("window r", fontsize=8)
+    ax_r.set_xlabel("time from the alignment point (s)", fontsize=8)
+    for x in (ax, ax_r):
+        x.tick_params(labelsize=7)
+        x.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out_dir / "lag.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _track_html(tr: dict[str, Any]) -> str:
+    return ("<p><b>Windowed re-alignment.</b> The metrics below are on B re-aligned window by window: a shift "
+            "tracked along the run, so phase drift between the runs is not counted as error. What was removed is "
+            "the track itself:</p>"
+            + _table([[tr["windows"], tr["window_s"], tr["hop_s"], tr["search_s"], tr["gait_period_s"],
+                       tr["shift_min_s"], tr["shift_max_s"], tr["drift_s"], tr["stretch"] * 100, tr["r_min"],
+                       tr["r_median"]]],
+                     ["windows", "window (s)", "hop (s)", "search ± (s)", "gait period (s)", "shift min (s)",
+                      "shift max (s)", "drift last−first (s)", "stretch (%)", "r min", "r median"]))
+
+
 def _fmt(v: Any) -> str:
     if v is None:
         return "–"
@@ -85,8 +115,10 @@ def write_html(out_dir: Path, m: dict[str, Any], images: list[Path]) -> Path:
              _table([[k, m[k]["path"], m[k]["duration_s"], m[k]["complete"]] for k in ("a", "b")],
                     ["run", "log", "duration (s)", "file complete"]),
              "<h2>Alignment</h2>",
-             _table([[al["method"] + (f" ({al['anchor']})" if al["anchor"] else ""), al["shift_s"], al["shift_ticks"],
+             _table([[al["method"] + (f" on {al['base_method']}" if al["track"] else "")
+                      + (f" ({al['anchor']})" if al["anchor"] else ""), al["shift_s"], al["shift_ticks"],
                       al["score"], al["detail"]]], ["method", "shift B−A (s)", "shift (ticks)", "xcorr r", "detail"]),
+             _track_html(al["track"]) if al.get("track") else "",
              f"<p>Overlap {ov['duration_s']:.2f} s, {ov['samples']} samples.</p>",
              "<h2>Joints (position)</h2>",
              _table([[j, v["rmse"], v["mae"], v["max_abs"], v["pearson_r"], v["dtw"], v["dtw_rms"]]

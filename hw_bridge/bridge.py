@@ -33,7 +33,7 @@ from bus.joint_order import JointOrder
 from bus.messages import JointCommand, SensorFrame
 from hw_bridge.config import CanConfig, startup_range
 from hw_bridge.imu_source import ImuSource
-from hw_bridge.mit_codec import ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, pack_command
+from hw_bridge.mit_codec import ENTER_MOTOR_MODE, EXIT_MOTOR_MODE, pack_command, unpack_command
 from hw_bridge.motor_bus import MotorBus, Reply
 
 log = logging.getLogger("locokit.can")
@@ -336,7 +336,7 @@ class CanBridge:
 
     def _send_command(self, q_des, dq_des, kp, kd, tau_ff, q) -> np.ndarray:
         """Cap, convert to motor units, clamp to each actuator's range, pack, send; returns the joint-side
-        command as applied (5, n)."""
+        command as applied (5, n): as the firmware decodes the frames, quantised to its steps."""
         kp = np.maximum(kp, 0.0)
         kd = np.maximum(kd, 0.0)
         tau_ff = np.clip(tau_ff, -self._cap, self._cap)
@@ -354,4 +354,7 @@ class CanBridge:
                   for i, j in enumerate(self.joint_names)}
         self._send(frames)
         self._frames = frames
-        return np.stack([d * p_m / g + self._offset, d * v_m / g, kp_m * g**2, kd_m * g**2, d * t_m * g])
+        # What the firmware decodes (quantised to its steps), not what was asked for.
+        sent = np.array([unpack_command(self._limits[i], frames[j]) for i, j in enumerate(self.joint_names)]).T
+        return np.stack([d * sent[0] / g + self._offset, d * sent[1] / g, sent[2] * g**2, sent[3] * g**2,
+                         d * sent[4] * g])

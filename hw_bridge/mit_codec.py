@@ -5,7 +5,11 @@ Command (host -> motor, standard ID = the motor's CAN ID, 8 bytes), big-endian b
 Reply (motor -> host, 6 bytes; some firmwares append temperatures, ignored here):
     id p[15:8] p[7:0] v[11:4] v[3:0]|t[11:8] t[7:0]
 
-A value x maps to an unsigned integer (x - min) * (2^bits - 1) / (max - min), truncated. The
+A value x maps to an unsigned integer near (x - min) * (2^bits - 1) / (max - min): the host rounds
+its commands to the nearest step (a tie goes down, so the all-zero command is the familiar
+7F FF 7F F0 00 00 07 FF); the firmware truncates its replies. Truncating commands would lower
+every gain by up to one step: with a 2:1 gear (gains / 4 at the motor) kp 20 became 19.54,
+which slows the trot measurably (docs/hardware.md). The
 firmware does not clamp: an out-of-range value wraps around into a wild setpoint, so every
 field is clamped to the actuator's range here, before quantising. Values are in the motor's
 own units (rad, rad/s, N·m at its output shaft); joint-space conversion is hw_bridge.bridge's.
@@ -59,13 +63,18 @@ ACTUATORS: dict[str, MitLimits] = {
 }
 
 
-def float_to_uint(x: float, x_min: float, x_max: float, bits: int) -> int:
-    """Quantise `x`, clamped to [x_min, x_max], to `bits` bits as the firmware decodes it (truncating)."""
+def float_to_uint(x: float, x_min: float, x_max: float, bits: int, *, nearest: bool = True) -> int:
+    """Quantise `x`, clamped to [x_min, x_max], to `bits` bits as the firmware decodes it.
+
+    nearest (the host's commands): the nearest step, a tie going down; else truncated, as the
+    firmware's own float_to_uint encodes its replies.
+    """
     if not math.isfinite(x):
         raise ValueError(f"float_to_uint: expected a finite value, got {x!r}")
     span = x_max - x_min
     x = min(max(x, x_min), x_max)
-    return min(int((x - x_min) * ((1 << bits) - 1) / span), (1 << bits) - 1)
+    scaled = (x - x_min) * ((1 << bits) - 1) / span
+    return min(max(math.ceil(scaled - 0.5), 0) if nearest else int(scaled), (1 << bits) - 1)
 
 
 def uint_to_float(u: int, x_min: float, x_max: float, bits: int) -> float:
@@ -121,13 +130,14 @@ def unpack_command(limits: MitLimits, data: bytes) -> tuple[float, float, float,
 
 
 def pack_reply(limits: MitLimits, motor_id: int, p: float, v: float, t: float) -> bytes:
-    """The 6-byte reply a motor sends: its id byte, then position, velocity, torque (clamped)."""
+    """The 6-byte reply a motor sends: its id byte, then position, velocity, torque (clamped, truncated as
+    the firmware does)."""
     if not 0 <= motor_id <= 0xFF:
         raise ValueError(f"motor_id: expected 0..255 (one byte), got {motor_id}")
     lim = limits
-    p_i = float_to_uint(p, -lim.p_max, lim.p_max, P_BITS)
-    v_i = float_to_uint(v, -lim.v_max, lim.v_max, V_BITS)
-    t_i = float_to_uint(t, -lim.t_max, lim.t_max, T_BITS)
+    p_i = float_to_uint(p, -lim.p_max, lim.p_max, P_BITS, nearest=False)
+    v_i = float_to_uint(v, -lim.v_max, lim.v_max, V_BITS, nearest=False)
+    t_i = float_to_uint(t, -lim.t_max, lim.t_max, T_BITS, nearest=False)
     return bytes((motor_id, p_i >> 8, p_i & 0xFF, v_i >> 4, ((v_i & 0xF) << 4) | (t_i >> 8), t_i & 0xFF))
 
 

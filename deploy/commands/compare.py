@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from deploy.compare import compare_runs
-from deploy.compare_align import METHODS
+from deploy.compare import ALIGN_CHOICES, compare_runs
 from deploy.progress import byte_bar
 
 
@@ -20,10 +19,15 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("a", type=Path, help="the reference log (MCAP from `locokit run --log`)")
     p.add_argument("b", type=Path, help="the log compared against it")
     p.add_argument("--out", type=Path, required=True, help="folder for the report (created if missing)")
-    p.add_argument("--align", choices=METHODS, default="auto",
+    p.add_argument("--align", choices=ALIGN_CHOICES, default="auto",
                    help="events: the first walk start (else attack start) in both logs; xcorr: overlap-normalised "
                    "cross-correlation of joint positions; none: the logs' own clocks; auto (default): events when "
-                   "both logs have one, else xcorr")
+                   "both logs have one, else xcorr; windowed: auto's shift, then re-aligned per --window-s window "
+                   "(a slowly varying shift, tracked and reported: phase drift is not counted as error)")
+    p.add_argument("--window-s", type=float, default=2.0, help="windowed: window length, s (default 2; hop half)")
+    p.add_argument("--search-s", type=float, default=None,
+                   help="windowed: each window's shift within ± this of the previous one's, s (default: half of "
+                   "A's dominant joint period, the gait's)")
     p.add_argument("--max-shift", type=float, default=5.0, help="xcorr: largest shift searched, s (default 5)")
     p.add_argument("--dtw-window", type=float, default=0.5, help="DTW band, s (default 0.5)")
     p.add_argument("--no-plots", action="store_true", help="metrics.json only: no PNG, no report.html")
@@ -32,9 +36,18 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _track_line(tr: dict) -> str:
+    return (f"  windowed: {tr['windows']} windows of {tr['window_s']:g} s (hop {tr['hop_s']:g} s, search "
+            f"±{tr['search_s']:.3f} s), shift {tr['shift_min_s']:+.3f}..{tr['shift_max_s']:+.3f} s, drift "
+            f"{tr['drift_s']:+.3f} s (stretch {tr['stretch'] * 100:+.2f} %), window r min {tr['r_min']:.3f} "
+            f"median {tr['r_median']:.3f}")
+
+
 def format_summary(m: dict) -> str:
     al = m["alignment"]
-    how = al["method"] + (f" on the {al['anchor']} start" if al["anchor"] else "")
+    how = al["base_method"] + (f" on the {al['anchor']} start" if al["anchor"] else "")
+    if al.get("track"):
+        how = f"windowed re-alignment from {how}"
     joints = m["joints"]
     rmse = [v["rmse"] for v in joints.values() if v["rmse"] is not None]
     worst = max(joints, key=lambda j: joints[j]["rmse"] or 0.0) if joints else "-"
@@ -44,6 +57,7 @@ def format_summary(m: dict) -> str:
         f"locokit compare: {m['a']['path']} (A) vs {m['b']['path']} (B)",
         f"  aligned by {how}: B is {al['shift_s']:+.3f} s ({al['shift_ticks']:+.2f} ticks) from A; "
         f"overlap {m['overlap']['duration_s']:.2f} s, {m['overlap']['samples']} samples",
+        *([_track_line(al["track"])] if al.get("track") else []),
         f"  joints: mean RMSE {sum(rmse) / len(rmse) if rmse else float('nan'):.4f} rad "
         f"(worst {worst} {joints[worst]['rmse'] or 0.0:.4f}), min r {min(rs) if rs else float('nan'):.4f}, "
         f"DTW all joints {m['joints_dtw'] or 0.0:.4f} rad",
@@ -71,6 +85,7 @@ def main(argv: list[str]) -> int:
     with byte_bar(f"reading {args.a.name}", enabled=enabled) as pa, byte_bar(f"reading {args.b.name}",
                                                                              enabled=enabled) as pb:
         metrics = compare_runs(args.a, args.b, args.out, align=args.align, max_shift_s=args.max_shift,
-                               dtw_window_s=args.dtw_window, plots=not args.no_plots, progress=(pa, pb))
+                               dtw_window_s=args.dtw_window, window_s=args.window_s, search_s=args.search_s,
+                               plots=not args.no_plots, progress=(pa, pb))
     print(format_summary(metrics | {"out": str(args.out)}))
     return 0

@@ -155,3 +155,79 @@ def test_align_events_without_a_common_event_is_refused(logs, tmp_path):
     stand = lockstep_log(tmp_path / "stand.mcap", duration_s=1.0)  # the ramp is 2 s: no walk start
     with pytest.raises(ConfigError, match="--align events: expected a walk start or an attack start"):
         compare_runs(logs["a"], stand, tmp_path, align="events")
+
+
+def _drift_s(t: np.ndarray) -> np.ndarray:
+    """A slow time warp: B's clock runs 1 % slow and wobbles ±20 ms over 10 s (the way two gaits drift apart)."""
+    return 0.01 * t + 0.02 * np.sin(2 * np.pi * t / 10.0)
+
+
+def _warped_log(src, dst):
+    """`src` with every log time t moved to t + _drift_s(t): the same run, its phase sliding slowly."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    with src.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        messages = [(ch.id, m) for _, ch, m in reader.iter_messages()]
+    with dst.open("wb") as out:
+        w = Writer(out, compression=CompressionType.ZSTD)
+        w.start(profile="", library="locokit-test")
+        schemas = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channels = {cid: w.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0))
+                    for cid, c in summary.channels.items()}
+        for name, data in meta:
+            w.add_metadata(name, data)
+        for seq, (cid, m) in enumerate(messages):
+            t = m.log_time * 1e-9
+            ns = round((t + float(_drift_s(np.array(t)))) * 1e9)
+            w.add_message(channels[cid], log_time=ns, data=m.data, publish_time=ns, sequence=seq)
+        w.finish()
+    return dst
+
+
+@pytest.fixture(scope="module")
+def drifting(tmp_path_factory):
+    d = tmp_path_factory.mktemp("drift")
+    a = lockstep_log(d / "a12.mcap", duration_s=12.0)
+    return {"a": a, "warped": _warped_log(a, d / "warped.mcap")}
+
+
+def test_windowed_alignment_recovers_a_slowly_drifting_copy_that_one_global_shift_cannot(drifting, tmp_path):
+    glob = compare_runs(drifting["a"], drifting["warped"], tmp_path, plots=False)
+    win = compare_runs(drifting["a"], drifting["warped"], tmp_path, align="windowed", window_s=1.0, plots=False)
+    assert glob["alignment"]["method"] == "events" and glob["alignment"]["track"] is None
+    assert max(j["rmse"] for j in glob["joints"].values()) > 0.08   # up to 80 ms of a 0.5 s trot apart
+    assert win["alignment"]["method"] == "windowed" and win["alignment"]["base_method"] == "events"
+    assert max(j["rmse"] for j in win["joints"].values()) < 0.01
+    assert min(j["pearson_r"] for j in win["joints"].values() if j["pearson_r"] is not None) > 0.99
+    tr = win["alignment"]["track"]
+    t, shift = np.array(tr["t_s"]), np.array(tr["shift_s"])
+    walking = t > 2.5   # the stand ramp (to 2 s) moves slowly and pins the lag less
+    np.testing.assert_allclose(shift[walking], _drift_s(t[walking]), atol=0.004)   # the warp, within 1/5 tick
+    np.testing.assert_allclose(shift, _drift_s(t), atol=0.01)
+    assert tr["drift_s"] == pytest.approx(float(_drift_s(t[-1]) - _drift_s(t[0])), abs=0.01)
+    assert tr["stretch"] == pytest.approx(0.01, abs=0.005)
+    assert 0.3 < tr["gait_period_s"] < 0.8 and tr["search_s"] == pytest.approx(tr["gait_period_s"] / 2)
+
+
+def test_windowed_alignment_of_a_run_with_itself_tracks_no_shift(drifting, tmp_path):
+    m = compare_runs(drifting["a"], drifting["a"], tmp_path, align="windowed", window_s=1.0, plots=False)
+    tr = m["alignment"]["track"]
+    assert tr["windows"] >= 10 and tr["shift_min_s"] == tr["shift_max_s"] == 0.0 and tr["drift_s"] == 0.0
+    _assert_identical(m, _moving(read_run(drifting["a"])))
+
+
+def test_windowed_alignment_reports_its_track_in_the_report_and_the_summary(drifting, tmp_path, capsys):
+    assert cli.main(["compare", str(drifting["a"]), str(drifting["warped"]), "--out", str(tmp_path), "--align",
+                     "windowed", "--window-s", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "aligned by windowed re-alignment from events on the walk start" in out
+    assert re.search(r"windowed: \d+ windows of 2 s .* drift \+0\.\d+ s \(stretch \+\d\.\d+ %\)", out), out
+    page = (tmp_path / "report.html").read_text()
+    assert "Windowed re-alignment" in page and "stretch (%)" in page
+    assert sorted(re.findall(r"<img src='([^']+)'", page)) == ["base.png", "joints.png", "lag.png"]
+    with pytest.raises(ConfigError, match="window_s"):
+        compare_runs(drifting["a"], drifting["warped"], tmp_path, align="windowed", window_s=-1.0, plots=False)

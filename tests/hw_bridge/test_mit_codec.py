@@ -25,7 +25,7 @@ MC, AK, DM = ACTUATORS["mini_cheetah"], ACTUATORS["ak80_9"], ACTUATORS["dm_j4310
 
 
 def test_golden_all_zero_mini_cheetah_command():
-    # p (0+12.5)*65535/25 = 32767.5 -> 0x7FFF; v 65*4095/130 = 2047.5 -> 0x7FF; kp, kd 0; t 0x7FF
+    # p (0+12.5)*65535/25 = 32767.5, a tie, goes down -> 0x7FFF; v 65*4095/130 = 2047.5 -> 0x7FF; kp, kd 0; t 0x7FF
     assert pack_command(MC, 0, 0, 0, 0, 0) == bytes.fromhex("7FFF7FF0000007FF")
 
 
@@ -35,13 +35,23 @@ def test_golden_extremes_mini_cheetah_command():
 
 
 def test_golden_ak80_9_stand_command():
-    # p 13.5*65535/25 = 35388.9 -> 0x8A3C; v 0x7FF; kp 20*4095/500 = 163.8 -> 0x0A3; kd 0.5*4095/5 = 409.5 -> 0x199
-    assert pack_command(AK, 1.0, 0.0, 20.0, 0.5, 0.0) == bytes.fromhex("8A3C7FF0A31997FF")
+    # p 13.5*65535/25 = 35388.9 -> 0x8A3D; v 0x7FF; kp 20*4095/500 = 163.8 -> 0x0A4; kd 0.5*4095/5 = 409.5 -> 0x199
+    assert pack_command(AK, 1.0, 0.0, 20.0, 0.5, 0.0) == bytes.fromhex("8A3D7FF0A41997FF")
 
 
 def test_golden_dm_j4310_torque_command():
-    # t 15*4095/20 = 3071.25 -> 0xBFF on the DM-J4310's ±10 N·m
+    # t 15*4095/20 = 3071.25 -> 0xBFF on the DM-J4310's ±10 N·m (nearest)
     assert pack_command(DM, 0, 0, 0, 0, 5.0) == bytes.fromhex("7FFF7FF000000BFF")
+
+
+def test_commands_round_to_the_nearest_step_and_replies_truncate_as_the_firmware_does():
+    # kp 20 at the joint through a 2:1 gear is 5 at the motor: 5*4095/500 = 40.95. Truncating gave 40 steps,
+    # 19.54 at the joint (2.3 % soft, a slower trot); the nearest is 41 steps, 20.02.
+    kp = unpack_command(AK, pack_command(AK, 0, 0, 5.0, 0, 0))[2]
+    assert kp * 4 == pytest.approx(41 * 500 / 4095 * 4) and abs(kp * 4 - 20.0) < 0.025
+    assert float_to_uint(40.95 * 500 / 4095, 0, 500, 12) == 41
+    assert float_to_uint(40.95 * 500 / 4095, 0, 500, 12, nearest=False) == 40
+    assert float_to_uint(0.0, -1, 1, 12) == 2047   # 2047.5: a tie goes down
 
 
 def test_golden_reply():
@@ -91,7 +101,7 @@ def test_command_round_trip_within_one_step(name):
              rng.uniform(0, lim.kd_max), rng.uniform(-lim.t_max, lim.t_max))
         back = unpack_command(lim, pack_command(lim, *x))
         for value, got, step in zip(x, back, steps, strict=True):
-            assert 0.0 <= value - got < step + 1e-9   # truncation: never above, less than one step below
+            assert abs(value - got) <= step / 2 + 1e-9   # the nearest step
 
 
 @pytest.mark.parametrize("name", sorted(ACTUATORS))
