@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 from pathlib import Path
 from typing import Any
 
+from bus.errors import ConfigError
 from deploy.campaign import CampaignSettings, run_campaign, shrink
 from deploy.commands import add_config_argument
 from deploy.config import load_run_config
@@ -37,6 +39,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--shrink", action="store_true", help="bisect the envelope scale in [0, --scale] for the smallest "
                    "that still makes the robot fall (6 steps, --trials each)")
     p.add_argument("--json", type=Path, help="write the summary and every trial to this JSON file")
+    p.add_argument("--card", type=Path, help="write the result into this adversary card's evaluation section "
+                   "(e.g. configs/adversaries/<name>/CARD.md)")
     return p
 
 
@@ -72,5 +76,11 @@ def main(argv: list[str]) -> int:
         text = format_results(result)
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
+    if args.card:
+        if args.shrink:
+            raise ConfigError("--card: only for a campaign, not --shrink")
+        from deploy.training.adversary_export import write_campaign_evaluation
+
+        write_campaign_evaluation(args.card, "locokit campaign " + shlex.join(argv), result)
     print(text)
     return 0

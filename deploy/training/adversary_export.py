@@ -106,3 +106,20 @@ def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path) -> No
                   f"mean |Δ attack| {line['mean_abs_delta']:.4f} of the range per tick, action std "
                   f"{line['action_std']:.2f}, {line['samples_per_s']:.0f} ticks/s.", ""]
     (out_dir / CARD).write_text("\n".join(lines))
+
+
+def write_campaign_evaluation(card: Path, command: str, result: dict[str, Any]) -> None:
+    """The campaign that measured the adversary, in its card's evaluation section (replaced if present)."""
+    from deploy.training.export import write_evaluation
+
+    w = result["watchdog"]
+
+    def s(v: Any) -> str:
+        return "-" if v is None else f"{v:.2f} s"
+
+    write_evaluation(card, "\n".join([
+        "## Evaluation", "", f"`{command}`", "",
+        f"- {result['falls']} falls in {result['trials']} trials ({result['fall_rate']:.1%}); time to fall from arming "
+        f"mean {s(result['time_to_fall_mean_s'])}, min {s(result['time_to_fall_min_s'])}",
+        f"- the watchdog (in shadow) caught {w['caught']} of the falls at least 0.1 s before the robot was down",
+    ]))
