@@ -117,7 +117,7 @@ def write_campaign_evaluation(card: Path, command: str, result: dict[str, Any]) 
     def s(v: Any) -> str:
         return "-" if v is None else f"{v:.2f} s"
 
-    write_evaluation(card, "\n".join([
+    write_evaluation(card, begin="<!-- evaluation: written by locokit campaign --card -->", text="\n".join([
         "## Evaluation", "", f"`{command}`", "",
         f"- {result['falls']} falls in {result['trials']} trials ({result['fall_rate']:.1%}); time to fall from arming "
         f"mean {s(result['time_to_fall_mean_s'])}, min {s(result['time_to_fall_min_s'])}",

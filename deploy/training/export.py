@@ -104,12 +104,12 @@ def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
     (out_dir / CARD).write_text("\n".join(lines))
 
 
-def write_evaluation(card: Path, text: str) -> None:
-    """Put (or replace) the evaluation section of a card."""
+def write_evaluation(card: Path, text: str, begin: str = EVAL_BEGIN) -> None:
+    """Put (or replace) the evaluation section of a card; `begin` is its opening marker (who writes it)."""
     old = card.read_text() if card.is_file() else ""
-    block = f"{EVAL_BEGIN}\n{text.rstrip()}\n{EVAL_END}"
-    if EVAL_BEGIN in old and EVAL_END in old:
-        start, end = old.index(EVAL_BEGIN), old.index(EVAL_END) + len(EVAL_END)
+    block = f"{begin}\n{text.rstrip()}\n{EVAL_END}"
+    if begin in old and EVAL_END in old:
+        start, end = old.index(begin), old.index(EVAL_END) + len(EVAL_END)
         new = old[:start] + block + old[end:]
     else:
         new = old.rstrip() + "\n\n" + block + "\n"
