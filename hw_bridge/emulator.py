@@ -37,7 +37,7 @@ from bus.errors import ConfigError
 from bus.messages import GroundTruth, ImuSample, JointCommand
 from hw_bridge.fault_injection import InjectedFault
 from hw_bridge.firmware import MotorFirmware
-from hw_bridge.motor_bus import CAN_ERR_BUSOFF, frame_time_s, open_can_bus
+from hw_bridge.motor_bus import CAN_ERR_BUSOFF, bus_fds, frame_time_s, open_can_bus
 
 log = logging.getLogger("locokit.emulate_can")
 PHYSICS_DT_S = 0.001
@@ -166,17 +166,7 @@ class CanEmulator:
     def open(self) -> None:
         for name, b in self.can.buses.items():
             self._buses[name] = open_can_bus(name, b)
-        fds: dict[int, str] | None = {}
-        for name, bus in self._buses.items():
-            try:
-                fd = bus.fileno()
-            except (NotImplementedError, OSError):
-                fd = -1
-            if fd < 0:
-                fds = None
-                break
-            fds[fd] = name
-        self._fds = fds
+        self._fds = bus_fds(self._buses)
         self.sim.open()
         self.sim.activate()
         self._t0 = self._clock()

@@ -40,6 +40,21 @@ def frame_time_s(n_bytes: int, bitrate: int) -> float:
     return frame_bits(n_bytes) / bitrate
 
 
+def bus_fds(buses: Mapping[str, object]) -> dict[int, str] | None:
+    """File descriptor -> bus name, to wait on every bus at once with select; None if one bus has none
+    (python-can's `virtual` interface), and then the caller polls."""
+    fds: dict[int, str] = {}
+    for name, bus in buses.items():
+        try:
+            fd = bus.fileno()
+        except (NotImplementedError, OSError):
+            fd = -1
+        if fd < 0:
+            return None
+        fds[fd] = name
+    return fds
+
+
 def open_can_bus(name: str, b: CanBusConfig):
     """A python-can bus for `[can.buses.<name>]`; BridgeError names the bus, interface and channel."""
     import can
@@ -116,17 +131,7 @@ class MotorBus:
             except BridgeError:
                 self.close()
                 raise
-        fds = {}
-        for name, bus in self._buses.items():
-            try:
-                fd = bus.fileno()
-            except (NotImplementedError, OSError):
-                fd = -1
-            if fd < 0:
-                fds = None
-                break
-            fds[fd] = name
-        self._fds = fds
+        self._fds = bus_fds(self._buses)
 
     def close(self) -> None:
         for bus in self._buses.values():
