@@ -13,6 +13,7 @@ Exposed to rsl_rl as a `VecEnv` with one observation group, "adversary".
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 
@@ -23,7 +24,7 @@ from tensordict import TensorDict
 
 from deploy.training.adversary_config import AdversaryTrainConfig
 from deploy.training.attack_batch import BatchAttack
-from sim_bridge.batch_env import BatchEnv
+from sim_bridge.batch_env import BatchEnv, TaskConfig
 
 
 def load_frozen_policy(cfg: AdversaryTrainConfig) -> torch.jit.ScriptModule:
@@ -60,6 +61,7 @@ class AdversaryEnv(VecEnv):
         self.episode_length = np.zeros(n, dtype=np.int64)
         self.last_terms: dict[str, np.ndarray] = {}
         self.last_fell = np.zeros(n, dtype=bool)
+        self.last_length = np.zeros(n, dtype=np.int64)   # decisions each episode had lasted, at the last step
         self._torque_limits = env._effort
         env.reset()
         self._obs = self._observe()
@@ -127,7 +129,5 @@ class AdversaryEnv(VecEnv):
         return self._obs, torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(dones), extras
 
 
-def _with_envs(cfg: AdversaryTrainConfig, num_envs: int):
-    import dataclasses
-
+def _with_envs(cfg: AdversaryTrainConfig, num_envs: int) -> TaskConfig:
     return dataclasses.replace(cfg.task, num_envs=num_envs)

@@ -121,7 +121,7 @@ class RobustifyEnv(RslVecEnv):
         attacked = np.arange(n) < math.ceil(cfg.file.adversary_fraction * n)
         c = cfg.adversary
         self.network = AdversaryNetwork(c)
-        self.perm = _joint_perm(c, t.robot.joint_names)
+        _check_joint_order(c, t.robot.joint_names)
         self.attack = BatchAttack(env, envelope=t.robot.attack.scaled(cfg.file.envelope_scale), outputs=c.outputs,
                                   output_index=c.output_index, terms=c.terms, obs_clip=c.obs_clip, attacked=attacked)
         self.ticks_per_decision = max(1, round(1.0 / (c.rate_hz * env.dt)))
@@ -154,13 +154,11 @@ class RobustifyEnv(RslVecEnv):
         return self._obs, torch.from_numpy(rewards.astype(np.float32)), torch.from_numpy(dones), extras
 
 
-def _joint_perm(c: AdversaryContract, joints: tuple[str, ...]) -> np.ndarray | None:
-    if not c.joint_names:
-        return None
-    if tuple(c.joint_names) != tuple(joints):
+def _check_joint_order(c: AdversaryContract, joints: tuple[str, ...]) -> None:
+    """The batch's joint arrays are in the policy's order; an adversary observing joints must use it too."""
+    if c.joint_names and tuple(c.joint_names) != tuple(joints):
         raise ContractError(f"{c.path} [adversary] joint_names: robustification observes joints in the policy's "
                             f"order {list(joints)}; the adversary's are {list(c.joint_names)}")
-    return None
 
 
 def warm_start_from_export(cfg: RobustifyConfig):
