@@ -28,13 +28,13 @@ def main() -> None:
         ev = json.loads(batch.read_text())
         res = campaign(r["run"], str(contract), trials, RUNS / name / "campaign.json", log=log)
         line = json.loads((RUNS / name / "run" / "progress.jsonl").read_text().splitlines()[-1])
-        data[label] = {"lambda": line.get("lipschitz_bound") and lam, "batch": ev,
-                       "campaign": {k: v for k, v in res.items() if k != "results"}, "last_iteration": line}
-        rows.append([label + ("" if lam is None else f" ({lam:g})"), f"{line['lipschitz_bound']:.3g}",
-                     f"{res['fall_rate']:.1%}", fmt(res["time_to_fall_mean_s"]), f"{ev['mean_abs_delta']:.4f}",
-                     f"{ev['high_freq_share']:.2%}"])
+        used = json.loads((RUNS / name / "run" / "config.json").read_text())["algorithm"]["lipschitz_coef"]
+        data[label] = {"lambda": used, "batch": ev, "campaign": {k: v for k, v in res.items() if k != "results"},
+                       "last_iteration": line}
+        rows.append([f"λ = {used:g}", f"{line['lipschitz_bound']:.3g}", f"{res['fall_rate']:.1%}",
+                     fmt(res["time_to_fall_mean_s"]), f"{ev['mean_abs_delta']:.4f}", f"{ev['high_freq_share']:.2%}"])
     write(f"lipschitz_{args.robot}", f"Lipschitz regularisation: λ = 0 against λ > 0 ({args.robot})",
-          ["adversary", "Π‖W_i‖∞", "campaign fall rate", "time to fall (s)", "mean |Δ| per tick (of range)",
+          ["adversary", "Π‖W_i‖∞", "campaign fall rate", "time to fall (s)", "mean abs Δ per tick (of range)",
            "energy above 5 Hz"], rows, log=log, data=data, quick=args.quick,
           notes=f"Same config and seed; only λ differs. Fall rate: {trials} campaign trials. Smoothness: the applied "
           "attack (after the envelope) in 256 batch-environment episodes, per output normalised by its range; the "
