@@ -18,12 +18,12 @@ import numpy as np
 from bus import topics
 from bus.errors import ConfigError
 from bus.messages import ImuSample
-from hw_bridge.imu_common import ImuStats, LatestImu, Reading
+from hw_bridge.imu_common import ImuStats, LatestImu, NewestReading
 
 QUAT_NORM_TOLERANCE = 0.01   # the driver normalises; further from unit length than this is a broken sender
 
 
-class BusImu:
+class BusImu(NewestReading):
     """`ImuSource` subscribed through the project's transport (in-process or Zenoh)."""
 
     def __init__(self, transport, robot_id: str, *, stale_timeout_s: float = 0.05,
@@ -72,15 +72,6 @@ class BusImu:
     def _reject(self, why: str) -> None:
         self.rejected += 1
         self.last_error = why
-
-    def latest(self) -> Reading | None:
-        return self._latest.get()
-
-    def age_s(self, now: float | None = None) -> float:
-        return self._latest.age_s(now)
-
-    def is_stale(self, now: float | None = None) -> bool:
-        return self._latest.is_stale(now)
 
     def stats(self) -> ImuStats:
         age = self._latest.age_s()

@@ -67,6 +67,21 @@ class LatestImu:
         return self.age_s(now) > self.stale_timeout_s
 
 
+class NewestReading:
+    """What every IMU source answers from its `LatestImu` (held in `self._latest`): the newest reading, its age."""
+
+    _latest: LatestImu
+
+    def latest(self) -> Reading | None:
+        return self._latest.get()
+
+    def age_s(self, now: float | None = None) -> float:
+        return self._latest.age_s(now)
+
+    def is_stale(self, now: float | None = None) -> bool:
+        return self._latest.is_stale(now)
+
+
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of (w, x, y, z) quaternions."""
     w1, x1, y1, z1 = a

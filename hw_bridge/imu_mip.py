@@ -42,6 +42,7 @@ from hw_bridge.imu_common import (
     STANDARD_GRAVITY,
     ImuStats,
     LatestImu,
+    NewestReading,
     Reading,
     matrix_to_quat,
     quat_conjugate,
@@ -302,7 +303,7 @@ def _default_open(port: str, baud: int, timeout_s: float):
     return serial.serial_for_url(port, baudrate=baud, timeout=timeout_s)
 
 
-class SerialImu:
+class SerialImu(NewestReading):
     """`ImuSource` for a MIP IMU on a serial port (a device path, or any pyserial URL such as `loop://`).
 
     A background thread reads the port, parses and converts; `latest()` is the newest reading. The
@@ -342,15 +343,6 @@ class SerialImu:
         """From an ImuConfig (hw_bridge/imu_config.py); the transport is not used."""
         return cls(cfg.port, cfg.baud, frames=MipFrames(cfg.base_from_sensor), stale_timeout_s=cfg.stale_timeout_s,
                    clock=clock)
-
-    def latest(self) -> Reading | None:
-        return self._latest.get()
-
-    def age_s(self, now: float | None = None) -> float:
-        return self._latest.age_s(now)
-
-    def is_stale(self, now: float | None = None) -> bool:
-        return self._latest.is_stale(now)
 
     def stats(self) -> ImuStats:
         p, a = self._parser, self._assembler
