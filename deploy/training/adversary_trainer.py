@@ -27,7 +27,7 @@ from tqdm import tqdm
 from bus.errors import ConfigError
 from deploy.training.adversary_config import AdversaryTrainConfig
 from deploy.training.adversary_env import AdversaryEnv
-from deploy.training.trainer import _truncate_log
+from deploy.training.trainer import prepare_run_dir, resume_run, rng_state
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,10 +82,6 @@ class _Stats:
                 **{f"rew_{k}": v / s for k, v in sorted(self.terms.items())}}
 
 
-def _rng_state(env: AdversaryEnv) -> dict[str, Any]:
-    return {"numpy": env.env.rng.bit_generator.state, "torch": torch.get_rng_state()}
-
-
 def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, progress: bool = True,
                     echo: Callable[[str], None] | None = None) -> AdversaryResult:
     torch.manual_seed(cfg.seed)
@@ -96,29 +92,12 @@ def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, pr
     run_dir, log_path = cfg.run_dir, cfg.run_dir / "progress.jsonl"
     start_it, samples0, wall0 = 0, 0, 0.0
     if resume is not None:
-        if not Path(resume).is_file():
-            raise ConfigError(f"--resume: no such checkpoint {resume}")
-        infos = runner.load(str(resume)) or {}
-        if infos.get("config_name") not in (None, cfg.name):
-            raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {cfg.name!r}")
-        if state := infos.get("rng"):
-            env.env.rng.bit_generator.state = state["numpy"]
-            torch.set_rng_state(state["torch"])
-        start_it = int(infos.get("iteration", 0)) + 1
-        samples0, wall0 = int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0))
+        start_it, samples0, wall0 = resume_run(runner, env, resume, cfg.name)
     elif cfg.runner.init_at_random_ep_len:
         env.episode_length_buf = torch.from_numpy(env.env.rng.integers(0, env.max_episode_length, env.num_envs))
     total_it = cfg.runner.max_iterations
-    if start_it >= total_it:
-        raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
-                          "leaves nothing to train (raise --max-iterations)")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "model.txt").write_text(description)
-    if resume is not None:
-        _truncate_log(log_path, start_it)
-    else:
-        log_path.write_text("")
-    (run_dir / "config.json").write_text(json.dumps(cfg.resolved(), indent=2, default=str))
+    prepare_run_dir(run_dir, description, cfg.resolved(), resumed=resume is not None, start_it=start_it,
+                    total_it=total_it)
     per_iter = cfg.runner.num_steps_per_env * env.num_envs * env.decision_steps
     stats = _Stats(env.dt)
     echo = echo or tqdm.write
@@ -133,7 +112,7 @@ def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, pr
         path = run_dir / f"model_{it}.pt"
         runner.current_learning_iteration = it
         runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
-                                      "config_name": cfg.name, "rng": _rng_state(env)})
+                                      "config_name": cfg.name, "rng": rng_state(env)})
         return path
 
     try:

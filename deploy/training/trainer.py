@@ -103,11 +103,11 @@ class _IterationStats:
         }
 
 
-def _rng_state(env: RslVecEnv) -> dict[str, Any]:
+def rng_state(env: Any) -> dict[str, Any]:
     return {"numpy": env.env.rng.bit_generator.state, "torch": torch.get_rng_state()}
 
 
-def _restore_rng(env: RslVecEnv, state: dict[str, Any] | None) -> None:
+def _restore_rng(env: Any, state: dict[str, Any] | None) -> None:
     if state:
         env.env.rng.bit_generator.state = state["numpy"]
         torch.set_rng_state(state["torch"])
@@ -136,27 +136,12 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
 
     start_it, samples0, wall0 = 0, 0, 0.0
     if resume is not None:
-        if not Path(resume).is_file():
-            raise ConfigError(f"--resume: no such checkpoint {resume}")
-        infos = runner.load(str(resume)) or {}
-        if infos.get("config_name") not in (None, cfg.name):
-            raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {cfg.name!r}")
-        _restore_rng(env, infos.get("rng"))
-        start_it = int(infos.get("iteration", runner.current_learning_iteration)) + 1
-        samples0, wall0 = int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0))
+        start_it, samples0, wall0 = resume_run(runner, env, resume, cfg.name)
     elif cfg.runner.init_at_random_ep_len:
         env.env.episode_length[:] = env.env.rng.integers(0, env.max_episode_length, env.num_envs)
     total_it = cfg.runner.max_iterations
-    if start_it >= total_it:  # before anything in the run directory changes
-        raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
-                          "leaves nothing to train (raise --max-iterations)")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "model.txt").write_text(description)
-    if resume is not None:
-        _truncate_log(log_path, start_it)
-    else:
-        log_path.write_text("")
-    (run_dir / "config.json").write_text(json.dumps(cfg.resolved(), indent=2, default=str))
+    prepare_run_dir(run_dir, description, cfg.resolved(), resumed=resume is not None, start_it=start_it,
+                    total_it=total_it)
     per_iter = cfg.runner.num_steps_per_env * env.num_envs
     stats = _IterationStats(env.num_envs, env.env.dt)
     echo = echo or tqdm.write
@@ -172,7 +157,7 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         path = run_dir / f"model_{it}.pt"
         runner.current_learning_iteration = it
         runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
-                                      "config_name": cfg.name, "rng": _rng_state(env), **(infos or {})})
+                                      "config_name": cfg.name, "rng": rng_state(env), **(infos or {})})
         return path
 
     try:
@@ -217,6 +202,36 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         bar.close()
     return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=total_it, samples=samples,
                        wall_time_s=wall, last=line)
+
+
+def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str) -> tuple[int, int, float]:
+    """`--resume`: the checkpoint's networks, optimiser and generators into `runner` and `env` (whose `.env` is
+    the batch environment); returns the first iteration to run, and the samples and wall time so far."""
+    if not Path(resume).is_file():
+        raise ConfigError(f"--resume: no such checkpoint {resume}")
+    infos = runner.load(str(resume)) or {}
+    if infos.get("config_name") not in (None, name):
+        raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {name!r}")
+    _restore_rng(env, infos.get("rng"))
+    start_it = int(infos.get("iteration", runner.current_learning_iteration)) + 1
+    return start_it, int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0))
+
+
+def prepare_run_dir(run_dir: Path, description: str, resolved: dict[str, Any], *, resumed: bool, start_it: int,
+                    total_it: int) -> None:
+    """Refuse a resume with nothing left to train (before the directory changes), then write the networks'
+    description, the resolved config, and a fresh log (or the log cut back to `start_it` on a resume)."""
+    if start_it >= total_it:
+        raise ConfigError(f"--resume: the checkpoint is at iteration {start_it - 1}; max_iterations {total_it} "
+                          "leaves nothing to train (raise --max-iterations)")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "model.txt").write_text(description)
+    log_path = run_dir / "progress.jsonl"
+    if resumed:
+        _truncate_log(log_path, start_it)
+    else:
+        log_path.write_text("")
+    (run_dir / "config.json").write_text(json.dumps(resolved, indent=2, default=str))
 
 
 def _truncate_log(path: Path, start_it: int) -> None:
