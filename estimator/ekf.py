@@ -18,13 +18,18 @@ update.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
 from filterpy.kalman import KalmanFilter
+from scipy.linalg.lapack import dgesv, dposv
 
-GRAVITY = np.array([0.0, 0.0, -9.81])
+# This runs every control tick on 3-vectors and 3x3 blocks, where numpy's cost is its per-call overhead, not
+# arithmetic: small products use ndarray.dot (half the cost of @ here) and short vector arithmetic runs on
+# Python floats.
+
+GRAVITY_Z = -9.81  # m/s^2, world z up
 N_X = 15
 TH, V, P, BG, BA = (slice(3 * i, 3 * i + 3) for i in range(5))
 
@@ -59,8 +64,8 @@ class FilterNoise:
 
 
 def skew(v: np.ndarray) -> np.ndarray:
-    x, y, z = v
-    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    """skew(v) @ u = v x u; Pinocchio's costs a seventh of building the matrix in numpy."""
+    return pin.skew(v)
 
 
 # skew(r) for a batch of vectors in one product: skew(r)[i, j] = -eps[i, j, k] r[k]
@@ -71,25 +76,62 @@ _SKEW_OF = -_EPS.transpose(2, 0, 1).reshape(3, 9)
 
 
 def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = q_wxyz
+    w, x, y, z = q_wxyz.tolist()
     return pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
 
 
 def matrix_to_quat(r: np.ndarray) -> np.ndarray:
     """(w, x, y, z), w >= 0."""
-    x, y, z, w = pin.Quaternion(r).coeffs()
+    # Eigen's conversion (what pin.Quaternion(r) runs), on Python floats: half the cost of the binding
+    m = r.tolist()
+    trace = m[0][0] + m[1][1] + m[2][2]
+    if trace > 0.0:
+        t = math.sqrt(trace + 1.0)
+        w = 0.5 * t
+        t = 0.5 / t
+        xyz = [(m[2][1] - m[1][2]) * t, (m[0][2] - m[2][0]) * t, (m[1][0] - m[0][1]) * t]
+    else:
+        i = 1 if m[1][1] > m[0][0] else 0
+        i = 2 if m[2][2] > m[i][i] else i
+        j, k = (i + 1) % 3, (i + 2) % 3
+        t = math.sqrt(m[i][i] - m[j][j] - m[k][k] + 1.0)
+        xyz = [0.0, 0.0, 0.0]
+        xyz[i] = 0.5 * t
+        t = 0.5 / t
+        w = (m[k][j] - m[j][k]) * t
+        xyz[j] = (m[j][i] + m[i][j]) * t
+        xyz[k] = (m[k][i] + m[i][k]) * t
+    x, y, z = xyz
     return np.array([w, x, y, z]) if w >= 0 else np.array([-w, -x, -y, -z])
 
 
 @dataclass(slots=True)
 class Measurement:
-    """Fixed slots of three rows each: one per foot, then the attitude. `offered` says which hold data."""
+    """Fixed slots of three rows each: one per foot, then the attitude. `offered` says which hold data.
+
+    `r` is fixed once the buffer is built: what is derived from it (`r_rows`, `upper`, `selections`) is kept."""
 
     residual: np.ndarray   # (slots, 3)
     h: np.ndarray          # (slots, 3, 15)
     r: np.ndarray          # (slots, 3) diagonal of the noise covariance
     dims: np.ndarray       # (slots,) informative rows (the attitude without yaw has two)
     offered: np.ndarray    # (slots,) bool
+    r_rows: list = field(init=False)       # r as Python floats
+    upper: np.ndarray = field(init=False)  # (slots, 6) flat indices of each slot's upper triangle in H P H^T
+    selections: dict = field(init=False)   # accepted slots (tuple of bool) -> (row indices, R)
+
+    def __post_init__(self) -> None:
+        self.r_rows = self.r.tolist()
+        k = 3 * len(self.r)
+        first = 3 * np.arange(len(self.r))[:, None]
+        row, col = np.triu_indices(3)
+        self.upper = (first + row) * k + first + col
+        self.selections = {}
+
+    def select(self, accept: tuple[bool, ...]) -> tuple[np.ndarray, np.ndarray]:
+        """Rows of the accepted slots in the (slots * 3)-row stack, and their noise covariance."""
+        rows = np.flatnonzero(np.repeat(accept, 3))
+        return rows, np.diag(self.r.reshape(-1)[rows])
 
 
 class LegOdometryEKF:
@@ -98,7 +140,8 @@ class LegOdometryEKF:
     def __init__(self, noise: FilterNoise) -> None:
         self.noise = noise
         self.kf = KalmanFilter(dim_x=N_X, dim_z=3)
-        self.kf.inv = np.linalg.inv  # filterpy's default; named because scipy's costs 4x more here
+        self.kf.inv = self._inverse
+        self._eye: dict[int, np.ndarray] = {}   # identity matrices by size, for the inverse
         self.kf.x = np.zeros(N_X)
         self.rot = np.eye(3)
         self.vel = np.zeros(3)
@@ -111,7 +154,23 @@ class LegOdometryEKF:
             np.full(3, n.gyro_bias_walk**2), np.full(3, n.accel_bias_walk**2)]))
         self._attitude_r = np.array([n.attitude_roll_pitch_std**2] * 2 + [n.attitude_yaw_std**2 or 1.0])
         self._f = np.eye(N_X)  # the transition matrix, refilled every step
+        self._dt = math.nan    # the dt that F's dt entries and Q (`_q`) are for
+        self._q = self._q_rate
         self.reset(np.eye(3), np.zeros(3))
+
+    def _inverse(self, s: np.ndarray) -> np.ndarray:
+        # S = H P H^T + R is symmetric positive definite: Cholesky (LAPACK's dposv against the identity) inverts
+        # it for a fifth less than LU, and called directly it skips np.linalg.inv's ~4 us of argument checks.
+        # One it refuses goes to LU (dgesv, what np.linalg.inv runs), which fails where np.linalg.inv would.
+        eye = self._eye.get(len(s))
+        if eye is None:
+            eye = self._eye[len(s)] = np.eye(len(s))
+        x, info = dposv(s, eye)[1:]
+        if info != 0:
+            x, info = dgesv(s, eye)[2:]
+            if info > 0:
+                raise np.linalg.LinAlgError("Singular matrix")
+        return x
 
     def measurement_buffer(self, n_feet: int) -> Measurement:
         """Slots for `n_feet` legs and the attitude, refilled by `fill_*` every tick."""
@@ -143,21 +202,30 @@ class LegOdometryEKF:
     # -- propagation -----------------------------------------------------------------------
     def propagate(self, gyro: np.ndarray, accel: np.ndarray, dt: float) -> None:
         """Strapdown integration of one IMU sample held over `dt`."""
-        omega = gyro - self.gyro_bias
-        acc_b = accel - self.accel_bias
+        (gx, gy, gz), (bx, by, bz) = gyro.tolist(), self.gyro_bias.tolist()
+        (ax, ay, az), (cx, cy, cz) = accel.tolist(), self.accel_bias.tolist()
+        ax, ay, az = ax - cx, ay - cy, az - cz  # specific force, base frame
         rot = self.rot
-        acc_w = rot @ acc_b + GRAVITY
-        self.pos = self.pos + self.vel * dt + (0.5 * dt * dt) * acc_w
-        self.vel = self.vel + acc_w * dt
-        step = pin.exp3(omega * dt)
-        self.rot = rot @ step
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot.tolist()
+        wx = r00 * ax + r01 * ay + r02 * az  # acceleration, world frame
+        wy = r10 * ax + r11 * ay + r12 * az
+        wz = r20 * ax + r21 * ay + r22 * az + GRAVITY_Z
+        (vx, vy, vz), (px, py, pz) = self.vel.tolist(), self.pos.tolist()
+        half_dt2 = 0.5 * dt * dt
+        self.pos = np.array([px + vx * dt + half_dt2 * wx, py + vy * dt + half_dt2 * wy, pz + vz * dt + half_dt2 * wz])
+        self.vel = np.array([vx + wx * dt, vy + wy * dt, vz + wz * dt])
+        step = pin.exp3(np.array([(gx - bx) * dt, (gy - by) * dt, (gz - bz) * dt]))
+        self.rot = rot.dot(step)
         f = self._f
+        if dt != self._dt:  # the dt entries of F and Q only change with dt, the same from one tick to the next
+            f[0, 9] = f[1, 10] = f[2, 11] = -dt
+            f[6, 3] = f[7, 4] = f[8, 5] = dt
+            self._q = self._q_rate * dt  # filterpy reads Q and never writes it, so it is kept for the next step
+            self._dt = dt
         f[TH, TH] = step.T
-        f[0, 9] = f[1, 10] = f[2, 11] = -dt
-        f[V, TH] = rot @ skew(acc_b * -dt)
+        f[V, TH] = rot.dot(skew(np.array([-dt * ax, -dt * ay, -dt * az])))
         f[V, BA] = rot * -dt
-        f[6, 3] = f[7, 4] = f[8, 5] = dt
-        self.kf.predict(F=f, Q=self._q_rate * dt)
+        self.kf.predict(F=f, Q=self._q)
 
     # -- measurements ----------------------------------------------------------------------
     def fill_legs(self, m: Measurement, foot_pos: np.ndarray, foot_vel: np.ndarray, gyro: np.ndarray,
@@ -166,14 +234,15 @@ class LegOdometryEKF:
         `stance` ones are offered."""
         n = len(foot_pos)
         rot_t = self.rot.T
-        v_body = rot_t @ self.vel
+        v_body = self.vel.dot(self.rot)  # R^T v
         omega = gyro - self.gyro_bias
         # z - h = -(J q̇ + w_m x r) - (R^T v + r x b_g) = -(J q̇ + (w_m - b_g) x r + R^T v)
-        m.residual[:n] = -(foot_vel + foot_pos @ skew(omega).T + v_body)
+        # r skew(w) = -(w x r) row by row: the same sum without the final negation
+        np.subtract(foot_pos.dot(skew(omega)) - foot_vel, v_body, out=m.residual[:n])
         h = m.h
         h[:n, :, TH] = skew(v_body)
         h[:n, :, V] = rot_t
-        h[:n, :, BG] = (foot_pos @ _SKEW_OF).reshape(n, 3, 3)
+        h[:n, :, BG] = foot_pos.dot(_SKEW_OF).reshape(n, 3, 3)
         m.offered[:n] = stance
 
     def fill_attitude(self, m: Measurement, rot_measured: np.ndarray | None) -> None:
@@ -181,28 +250,49 @@ class LegOdometryEKF:
         use = rot_measured is not None and self.noise.attitude_roll_pitch_std > 0
         m.offered[-1] = use
         if use:
-            m.residual[-1] = pin.log3(self.rot.T @ rot_measured)
+            m.residual[-1] = pin.log3(self.rot.T.dot(rot_measured))
 
-    def block_nis(self, m: Measurement) -> np.ndarray:
-        """(slots,) normalised innovation squared of each slot against the current prior."""
-        s = m.h @ self.kf.P @ m.h.transpose(0, 2, 1)
-        s += m.r[:, :, None] * np.eye(3)
-        y = m.residual[:, :, None]
-        return (y * np.linalg.solve(s, y)).sum(axis=(1, 2))
+    def block_nis(self, m: Measurement) -> list[float]:
+        """Normalised innovation squared of each slot against the current prior, one per slot (NaN for a slot
+        not offered)."""
+        h = m.h.reshape(-1, N_X)
+        # every row against every other in two BLAS products, which cost less than the batched per-slot ones;
+        # the slots' diagonal blocks are taken out of it
+        hph = h.dot(self.kf.P).dot(h.T).take(m.upper).tolist()
+        # y^T S^-1 y = y^T adj(S) y / det(S) with S symmetric, on Python floats: for five 3x3 blocks this
+        # costs less than one batched np.linalg.solve, and the gate reads the values as Python floats anyway.
+        nis = []
+        for offered, (a, b, c, e, f, i), (ra, re, ri), (x, y, z) in zip(m.offered.tolist(), hph, m.r_rows,
+                                                                        m.residual.tolist(), strict=True):
+            if not offered:
+                nis.append(math.nan)
+                continue
+            a, e, i = a + ra, e + re, i + ri
+            c00, c01, c02 = e * i - f * f, c * f - b * i, b * f - c * e  # the cofactors (= adj(S))
+            c11, c12, c22 = a * i - c * c, b * c - a * f, a * e - b * b
+            det = a * c00 + b * c01 + c * c02
+            if det == 0.0:
+                raise np.linalg.LinAlgError("Singular matrix")
+            quad = x * x * c00 + y * y * c11 + z * z * c22 + 2.0 * (x * y * c01 + x * z * c02 + y * z * c12)
+            nis.append(quad / det)
+        return nis
 
-    def update(self, m: Measurement, accept: np.ndarray) -> None:
-        """One joint update with the accepted slots (bool (slots,))."""
-        rows = np.repeat(accept, 3)
-        residual = m.residual.reshape(-1)[rows]
+    def update(self, m: Measurement, accept) -> None:
+        """One joint update with the accepted slots (a bool per slot)."""
+        accept = tuple(accept)
+        selected = m.selections.get(accept)
+        if selected is None:
+            selected = m.selections[accept] = m.select(accept)
+        rows, r = selected
         kf = self.kf
-        kf.dim_z = len(residual)
+        kf.dim_z = len(rows)
         # The error state is zero before the update: the residual is the innovation y = z - H x.
-        kf.update(residual, R=np.diag(m.r.reshape(-1)[rows]), H=m.h.reshape(-1, N_X)[rows])
+        kf.update(m.residual.ravel()[rows], R=r, H=m.h.reshape(-1, N_X).take(rows, axis=0))  # take: half of [rows]
         self._inject()
 
     def _inject(self) -> None:
         dx = self.kf.x
-        self.rot = self.rot @ pin.exp3(dx[TH])
+        self.rot = self.rot.dot(pin.exp3(dx[TH]))
         self.vel = self.vel + dx[V]
         self.pos = self.pos + dx[P]
         self.gyro_bias = self.gyro_bias + dx[BG]
@@ -211,11 +301,11 @@ class LegOdometryEKF:
         self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
 
     def finite(self) -> bool:
-        # any NaN or infinity in the covariance or the state spoils this one sum
-        add = np.add.reduce
-        return math.isfinite(add(self.kf.P, None) + add(self.rot, None) + add(self.vel) + add(self.pos)
-                             + add(self.gyro_bias) + add(self.accel_bias))
+        # any NaN or infinity in the covariance or the state spoils this one sum (small arrays on Python floats,
+        # which costs less than numpy's reduce)
+        return math.isfinite(np.add.reduce(self.kf.P, None) + sum(self.rot.ravel().tolist()) + sum(self.vel.tolist())
+                             + sum(self.pos.tolist()) + sum(self.gyro_bias.tolist()) + sum(self.accel_bias.tolist()))
 
     @property
     def velocity_std(self) -> np.ndarray:
-        return np.sqrt(np.maximum(np.diag(self.kf.P)[V], 0.0))
+        return np.sqrt(np.maximum(self.kf.P.diagonal()[V], 0.0))

@@ -69,9 +69,14 @@ class LegKinematics:
         self.leg_joints = np.array(legs)
         leg_v = np.array([[model.joints[pin_joints[joint_names[i]]].idx_v for i in leg] for leg in legs])
         n = len(legs)
-        # one fancy index takes each foot's three leg columns out of the stacked (n, 3, nv) Jacobians
-        self._jac_index = (np.arange(n)[:, None, None], np.arange(3)[None, :, None], leg_v[:, None, :])
+        # flat indices that take each foot's three leg columns of its linear rows out of the stacked (n, 6, nv)
+        # Jacobians (np.take on flat indices costs a quarter of the same fancy index)
+        self._jac_index = np.ravel_multi_index((np.arange(n)[:, None, None], np.arange(3)[None, :, None],
+                                                leg_v[:, None, :]), (n, 6, model.nv))
         self._q = pin.neutral(model)
+        # Pinocchio's v index of each robot joint; joints the robot does not name keep zero velocity
+        self._v_index = np.array([model.joints[pin_joints[j]].idx_v for j in joint_names])
+        self._dq = np.zeros(model.nv)
         self.imu_rotation = np.eye(3)      # base <- IMU
         self.imu_position = np.zeros(3)    # IMU origin in the base frame, m
         if imu_link is not None:
@@ -89,6 +94,8 @@ class LegKinematics:
         pin.computeJointJacobians(model, data, self._q)  # also runs forward kinematics
         frame = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         pos = np.array([pin.updateFramePlacement(model, data, fid).translation for fid in self._frames])
-        jac = np.array([pin.getFrameJacobian(model, data, fid, frame)[:3] for fid in self._frames])[self._jac_index]
-        vel = (jac @ dq[self.leg_joints][:, :, None])[:, :, 0]
-        return LegState(foot_pos=pos, foot_vel=vel, jacobian=jac)
+        full = np.array([pin.getFrameJacobian(model, data, fid, frame) for fid in self._frames])  # (n, 6, nv)
+        self._dq[self._v_index] = dq
+        # one product over all columns: a foot's Jacobian is zero outside its own leg's (so a non-finite dq
+        # spoils every foot's velocity; the estimator evaluates only finite joints)
+        return LegState(foot_pos=pos, foot_vel=full[:, :3].dot(self._dq), jacobian=full.take(self._jac_index))

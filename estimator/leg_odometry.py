@@ -58,6 +58,8 @@ class LegOdometryEstimator:
         # base <- IMU rotation, None when the IMU is mounted square with the base (no products to do)
         self._imu_rot = None if np.allclose(kinematics.imu_rotation, np.eye(3)) else kinematics.imu_rotation
         self._meas = self.filter.measurement_buffer(len(kinematics.foot_names))
+        self._n_feet = len(kinematics.foot_names)
+        self._dims = self._meas.dims.tolist()
         self.rejected = 0
         self.reset()
 
@@ -78,7 +80,8 @@ class LegOdometryEstimator:
         q, dq, tau = frame.q[order], frame.dq[order], frame.tau[order]
         gyro_ok = _finite(frame.gyro, frame.accel)
         joints_ok = _finite(q, dq, tau)
-        quat_ok = _finite(frame.imu_quat) and float(frame.imu_quat @ frame.imu_quat) > 0.25
+        w, x, y, z = frame.imu_quat.tolist()
+        quat_ok = math.isfinite(w + x + y + z) and w * w + x * x + y * y + z * z > 0.25
         self.rejected += (not gyro_ok) + (not joints_ok) + (not quat_ok)
         r_bi = self._imu_rot
         if gyro_ok:  # the last good sample is held over a refused one
@@ -109,36 +112,38 @@ class LegOdometryEstimator:
         self._last_t = t
         dt = min(dt, health.max_dt_s)
         ekf = self.filter
-        saved = (ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P.copy())
+        # the filter replaces these arrays rather than writing into them, so holding them is a snapshot
+        saved = (ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P)
         ekf.propagate(self._gyro, self._accel, dt)
         m = self._meas
-        n_feet = len(self.contacts.contact)
+        n_feet = self._n_feet
         if joints_ok:
             legs = self.kin.evaluate(q, dq)
             force = foot_forces(legs.jacobian, tau[self.kin.leg_joints])
-            self._force = force @ ekf.rot[2]  # world-vertical component of base-frame forces
+            self._force = force.dot(ekf.rot[2])  # world-vertical component of base-frame forces
             stance = self.contacts.update(self._force)
             ekf.fill_legs(m, legs.foot_pos, legs.foot_vel, self._gyro, stance)
         else:
             m.offered[:n_feet] = False
         ekf.fill_attitude(m, imu_rot)
+        # The gate's bookkeeping on a handful of slots runs on Python lists: numpy costs ~1 us a call here.
         nis = ekf.block_nis(m)
-        accept = m.offered & (nis <= health.gate_nis)
-        stance = m.offered[:n_feet]
-        if stance.sum() >= 3:
+        offered = m.offered.tolist()
+        gate = health.gate_nis
+        accept = [o and v <= gate for o, v in zip(offered, nis, strict=True)]
+        stance = offered[:n_feet]
+        n_legs = stance.count(True)
+        if n_legs >= 3:
             # Three or more standing feet outvote one that slips: its velocity disagrees with theirs, even while
             # it still lies inside the prior's gate.
-            res = m.residual[:n_feet]
-            ordered = np.sort(res[stance], axis=0)
-            k = len(ordered)
-            median = 0.5 * (ordered[(k - 1) // 2] + ordered[k // 2])
-            off = res - median
-            accept[:n_feet] &= (off * off).sum(axis=1) <= health.agreement_mps**2
-        gated = int(m.offered.sum() - accept.sum())
-        dims = int(m.dims[accept].sum())
-        self._last_nis = float(nis[accept].sum())
-        legs_used = int(accept[:n_feet].sum())
-        n_legs = int(m.offered[:n_feet].sum())
+            self._agree(m.residual[:n_feet].tolist(), stance, accept)
+        dims, self._last_nis = 0, 0.0
+        for a, d, v in zip(accept, self._dims, nis, strict=True):
+            if a:
+                dims += d
+                self._last_nis += v
+        gated = offered.count(True) - accept.count(True)
+        legs_used = accept[:n_feet].count(True)
         if dims:
             ekf.update(m, accept)
         if not ekf.finite():  # never let one bad step poison every later one
@@ -156,6 +161,22 @@ class LegOdometryEstimator:
         elif legs_used:
             self._all_gated_s = 0.0
         return gated
+
+    def _agree(self, residual: list[list[float]], stance: list[bool], accept: list[bool]) -> None:
+        """Refuse (in `accept`) each foot farther than `agreement_mps` from the standing feet's median velocity."""
+        xs, ys, zs = zip(*[r for r, standing in zip(residual, stance, strict=True) if standing], strict=True)
+        if math.isfinite(sum(xs) + sum(ys) + sum(zs)):
+            xs, ys, zs = sorted(xs), sorted(ys), sorted(zs)
+        else:  # np.sort's place for NaN (last), which Python's sort has not
+            xs, ys, zs = np.sort(np.array([xs, ys, zs]), axis=1).tolist()
+        k = len(xs)
+        lo, hi = (k - 1) // 2, k // 2
+        mx, my, mz = 0.5 * (xs[lo] + xs[hi]), 0.5 * (ys[lo] + ys[hi]), 0.5 * (zs[lo] + zs[hi])
+        limit = self.config.health.agreement_mps**2
+        for i, (x, y, z) in enumerate(residual):
+            if accept[i]:
+                dx, dy, dz = x - mx, y - my, z - mz
+                accept[i] = dx * dx + dy * dy + dz * dz <= limit
 
     def diagnosis(self) -> str:
         """Why the estimate is unhealthy ("" when it is healthy)."""
@@ -178,12 +199,12 @@ class LegOdometryEstimator:
         vel_std = ekf.velocity_std
         # (a step that left the filter non-finite was rolled back, so the state here is finite)
         healthy = bool(self._nis_mean <= health.divergence_nis and self._all_gated_s < health.gate_timeout_s
-                       and float(vel_std.max()) <= health.max_velocity_std)
+                       and max(vel_std.tolist()) <= health.max_velocity_std)
         rot = ekf.rot
         return StateEstimate(
             # the filter and the detector replace these arrays every step, so they are not copied
             t=frame.t, tick=frame.tick, base_pos=ekf.pos, base_quat=matrix_to_quat(rot),
-            base_lin_vel_world=ekf.vel, base_lin_vel_body=rot.T @ ekf.vel,
+            base_lin_vel_world=ekf.vel, base_lin_vel_body=ekf.vel.dot(rot),
             base_ang_vel_body=self._gyro - ekf.gyro_bias, foot_names=self.kin.foot_names,
             foot_contact=self.contacts.contact, estimator="ekf", healthy=healthy, nis=self._last_nis,
             nis_mean=self._nis_mean, gated=gated, rejected=self.rejected, foot_force=self._force,
@@ -192,4 +213,8 @@ class LegOdometryEstimator:
 
 
 def _finite(*arrays: np.ndarray) -> bool:
-    return math.isfinite(sum(np.add.reduce(a, None) for a in arrays))  # a NaN or infinity spoils the sum
+    # a NaN or infinity spoils the sum; on Python floats it costs half of numpy's reduce over a few values
+    total = 0.0
+    for a in arrays:
+        total += sum(a.tolist())
+    return math.isfinite(total)

@@ -6,6 +6,7 @@ import dataclasses
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from bus import topics
@@ -14,6 +15,7 @@ from deploy.config import load_run_config
 from deploy.daemon import Daemon
 from deploy.estimator_eval import TARGETS, accuracy_run, rpy, walk_run
 from deploy.stack import build_stack, make_estimator
+from estimator.ekf import FilterNoise, LegOdometryEKF, matrix_to_quat
 
 A1 = Path(__file__).resolve().parents[2] / "configs" / "a1_sim.toml"
 
@@ -183,3 +185,49 @@ def test_estimator_choice_and_bad_estimator_config_are_refused_before_the_robot_
     run.write_text(A1.read_text().replace('policy = "policies/a1_flat/policy.toml"', 'policy = ""'))
     with pytest.raises(ConfigError, match="off_force_n"):
         load_run_config(run)
+
+
+
+# -- the filter's closed forms against numpy's general ones ---------------------------------------------
+
+def _filter_with_prior(noise: FilterNoise, rng: np.random.Generator) -> LegOdometryEKF:
+    ekf = LegOdometryEKF(noise)
+    a = rng.normal(size=(15, 15))
+    ekf.kf.P = a @ a.T * 1e-3 + np.eye(15) * 1e-4
+    ekf.rot = pin.exp3(rng.normal(size=3))
+    ekf.vel = rng.normal(size=3)
+    return ekf
+
+
+@pytest.mark.parametrize("yaw_std", [0.02, 0.0])
+def test_block_nis_is_each_slots_innovation_against_its_own_covariance(yaw_std):
+    rng = np.random.default_rng(0)
+    ekf = _filter_with_prior(FilterNoise(attitude_yaw_std=yaw_std), rng)
+    m = ekf.measurement_buffer(4)
+    ekf.fill_legs(m, rng.normal(size=(4, 3)) * 0.3, rng.normal(size=(4, 3)), rng.normal(size=3),
+                  np.array([True, False, True, True]))
+    ekf.fill_attitude(m, pin.exp3(rng.normal(size=3) * 0.05) @ ekf.rot)
+    s = m.h @ ekf.kf.P @ m.h.transpose(0, 2, 1) + m.r[:, :, None] * np.eye(3)
+    expected = [y @ np.linalg.solve(si, y) if o else np.nan for si, y, o in zip(s, m.residual, m.offered, strict=True)]
+    np.testing.assert_allclose(ekf.block_nis(m), expected, rtol=1e-12)  # the foot in swing: nan
+
+
+def test_filter_inverse_is_numpys_and_refuses_a_singular_matrix():
+    inv = LegOdometryEKF(FilterNoise()).kf.inv
+    a = np.random.default_rng(1).normal(size=(9, 9))
+    spd, indefinite = a @ a.T + np.eye(9), a + a.T  # the second takes the LU path
+    for s in (spd, indefinite):
+        np.testing.assert_allclose(inv(s), np.linalg.inv(s), rtol=1e-10, atol=1e-12)
+    with pytest.raises(np.linalg.LinAlgError):
+        inv(np.ones((6, 6)))
+
+
+def test_matrix_to_quat_is_pinocchios_on_every_branch():
+    rng = np.random.default_rng(2)
+    # small turns (positive trace), and half turns about each axis (its diagonal entry is the largest)
+    turns = [rng.normal(size=3) * 0.3 for _ in range(5)] + [np.pi * axis + 0.1 * rng.normal(size=3)
+                                                           for axis in np.eye(3)]
+    for v in turns:
+        r = pin.exp3(v)
+        x, y, z, w = pin.Quaternion(r).coeffs()
+        np.testing.assert_allclose(matrix_to_quat(r), np.array([w, x, y, z]) * (1 if w >= 0 else -1), atol=1e-15)

@@ -79,3 +79,14 @@ def test_contact_hysteresis_holds_between_the_thresholds():
 def test_contact_config_refuses_off_above_on():
     with pytest.raises(ValueError, match="off_force_n"):
         ContactConfig(on_force_n=10.0, off_force_n=20.0)
+
+
+def test_a_stretched_leg_has_no_force_and_the_others_keep_theirs(a1):
+    _, kin, _ = a1
+    legs = kin.evaluate(np.zeros(12) + 0.4, np.zeros(12))
+    jac = legs.jacobian.copy()
+    jac[1, :, 2] = jac[1, :, 1]  # two parallel joint axes: singular
+    tau = -np.einsum("fji,fj->fi", jac, np.array([[1.0, -2.0, 30.0]] * 4))
+    forces = foot_forces(jac, tau)
+    assert np.isnan(forces[1]).all()
+    np.testing.assert_allclose(np.delete(forces, 1, axis=0), [[1.0, -2.0, 30.0]] * 3, atol=1e-9)
