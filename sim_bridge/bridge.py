@@ -72,7 +72,9 @@ class MujocoBridge:
         self._held_wrench = np.zeros((self.model.nbody, 6))   # Perturbations, held until replaced
         self._attack_base = np.zeros(3)
         self._attack_feet = np.zeros((len(built.foot_geom_ids), 3))
+        self._attack_feet_on = False
         self._base_geoms = base_geoms
+        self._half_step = 0.5 * self.model.opt.timestep
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self) -> None:
@@ -92,6 +94,7 @@ class MujocoBridge:
         self._held_wrench[:] = 0.0
         self._attack_base[:] = 0.0
         self._attack_feet[:] = 0.0
+        self._attack_feet_on = False
         self._last_read_time = self.data.time
         self._opened = True
 
@@ -139,10 +142,13 @@ class MujocoBridge:
         else:
             self._tau = pd_torque(q, dq, cmd[0], cmd[1], cmd[2], cmd[3], cmd[4], b.effort_limit_nm)
         d.ctrl[b.actuator_ids] = self._tau
-        self._compose_wrenches()
-        before, resets = d.time, self._instability_count()
+        if self._attack_feet_on:
+            self._compose_wrenches()  # a foot force's lever arm moves with the foot
+        before = d.time
         mujoco.mj_step(self.model, d)
-        if self._instability_count() > resets:
+        # MuJoCo resets the data after an instability, which sets its clock back to one step: only then (and on
+        # the first step, where the clock cannot tell) are its warning counters, which cost more, worth reading.
+        if (d.time < before + self._half_step or before < self._half_step) and self._instability_count():
             # MuJoCo reset the data after an instability (nan or huge accelerations): the robot it had is gone.
             # Physics stops here, and every frame says so, rather than a robot reappearing at its spawn pose.
             self.diverged = (f"the simulation diverged at t = {before:.3f} s (MuJoCo reset its state after an "
@@ -256,6 +262,7 @@ class MujocoBridge:
             raise BridgeError("attack forces: non-finite value")
         self._attack_base[:] = base_force_n
         self._attack_feet[:] = foot_forces_n
+        self._attack_feet_on = bool(self._attack_feet.any())
         self._compose_wrenches()
 
     def _compose_wrenches(self) -> None:
@@ -264,7 +271,7 @@ class MujocoBridge:
         d.xfrc_applied[:] = self._held_wrench
         if self._attack_base.any():
             d.xfrc_applied[self.built.base_body_id, :3] += self._attack_base
-        if self._attack_feet.any():
+        if self._attack_feet_on:
             for i, body in enumerate(self._foot_body_ids):
                 f = self._attack_feet[i]
                 arm = d.geom_xpos[self.built.foot_geom_ids[i]] - d.xipos[body]

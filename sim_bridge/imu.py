@@ -35,8 +35,9 @@ class ImuNoise:
 
 def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of (w, x, y, z) quaternions."""
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
+    # on Python floats: the same numbers as numpy's scalars, at a fraction of their cost per operation
+    w1, x1, y1, z1 = a.tolist()
+    w2, x2, y2, z2 = b.tolist()
     return np.array(
         [
             w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
@@ -51,8 +52,8 @@ def quat_from_rotvec(v: np.ndarray) -> np.ndarray:
     angle = float(np.linalg.norm(v))
     if angle < 1e-12:
         return np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
-    axis = v / angle
-    return np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
+    s = math.sin(angle / 2)
+    return np.array([math.cos(angle / 2), *(s * (c / angle) for c in v.tolist())])
 
 
 class ImuModel:
@@ -69,6 +70,10 @@ class ImuModel:
         self.gyro_bias = on * rng.normal(0.0, n.gyro_bias_std, 3)
         self.accel_bias = on * rng.normal(0.0, n.accel_bias_std, 3)
         self.yaw_error = 0.0
+        # scales of measure()'s draw: bias walks (set per dt), yaw drift, gyro and accel noise, tilt
+        self._scales = np.concatenate([np.zeros(7), np.full(3, n.gyro_noise_std), np.full(3, n.accel_noise_std),
+                                       np.full(3, n.orientation_noise_std)])
+        self._root_dt = math.nan
 
     def measure(
         self, quat_wxyz: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt_s: float
@@ -77,14 +82,21 @@ class ImuModel:
         n = self.noise
         if not n.enabled:
             return quat_wxyz.copy(), gyro.copy(), accel.copy()
-        rng = self._rng
         root_dt = math.sqrt(max(dt_s, 0.0))
-        self.gyro_bias = self.gyro_bias + rng.normal(0.0, n.gyro_bias_walk * root_dt, 3)
-        self.accel_bias = self.accel_bias + rng.normal(0.0, n.accel_bias_walk * root_dt, 3)
-        self.yaw_error += rng.normal(0.0, n.yaw_drift_walk * root_dt)
-        gyro_m = gyro + self.gyro_bias + rng.normal(0.0, n.gyro_noise_std, 3)
-        accel_m = accel + self.accel_bias + rng.normal(0.0, n.accel_noise_std, 3)
-        tilt = rng.normal(0.0, n.orientation_noise_std, 3)
+        # One draw for all 16 normals (the same numbers, in the same order, as one call per term): this runs
+        # every tick, and each call of the generator costs more than its arithmetic.
+        if root_dt != self._root_dt:
+            self._root_dt = root_dt
+            self._scales[:3] = n.gyro_bias_walk * root_dt
+            self._scales[3:6] = n.accel_bias_walk * root_dt
+            self._scales[6] = n.yaw_drift_walk * root_dt
+        z = self._rng.standard_normal(16) * self._scales
+        self.gyro_bias = self.gyro_bias + z[0:3]
+        self.accel_bias = self.accel_bias + z[3:6]
+        self.yaw_error += z[6]
+        gyro_m = gyro + self.gyro_bias + z[7:10]
+        accel_m = accel + self.accel_bias + z[10:13]
+        tilt = z[13:16]
         # The yaw error is about world z (left multiply); the small noise about the body axes.
         q = quat_multiply(quat_from_rotvec(np.array([0.0, 0.0, self.yaw_error])), quat_wxyz)
         q = quat_multiply(q, quat_from_rotvec(tilt))

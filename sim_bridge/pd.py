@@ -20,4 +20,5 @@ def pd_torque(
     Works on (..., n_joints) arrays, so the batched training environment uses it unchanged.
     """
     tau = kp * (q_des - q) + kd * (dq_des - dq) + tau_ff
-    return np.clip(tau, -effort_limit_nm, effort_limit_nm)
+    # the ufuncs, not np.clip: the same numbers without np.clip's Python layers, 4x per tick in the loop
+    return np.minimum(np.maximum(tau, -effort_limit_nm), effort_limit_nm)
