@@ -1,8 +1,10 @@
 """Logging cost: a lockstep run with `--log` against the same run without, in one process.
 
-The A1 walks its policy on the ekf for `--duration` simulated seconds (10 minutes by default),
-once without a log and once with the MCAP logger (every bus message, the per-tick TickRecord,
-the Foxglove channels, zstd chunks, the crash-safety flushes). Figures: wall time per tick of
+The A1 walks its policy on the ekf for `--duration` simulated seconds (10 minutes by default)
+with the MCAP logger (every bus message, the per-tick TickRecord, the Foxglove channels, zstd
+chunks, the crash-safety flushes), bracketed by two runs of half that length without a log, one
+before and one after: together they are the baseline, so a machine that speeds up or slows down
+during the runs biases neither side. Figures: wall time per tick of
 each, the difference (the logger's cost per tick; target <= 100 µs), and whether every tick's
 records are in the file (sensors, state, joint_command, status, tick: one each per tick).
 
@@ -62,16 +64,20 @@ def main() -> None:
     timed(cfg, 2.0, None)  # warm-up: imports, model build, policy load
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "run.mcap"
-        bare_s, bare = timed(cfg, args.duration, None)
+        before_s, before = timed(cfg, args.duration / 2, None)
         log_s, logged = timed(cfg, args.duration, path)
+        after_s, after = timed(cfg, args.duration / 2, None)
         size_mb = path.stat().st_size / 1e6
         with path.open("rb") as fh:
             summary = make_reader(fh).get_summary()
     counts = {c.topic.split("/", 2)[2]: summary.statistics.channel_message_counts[i]
               for i, c in summary.channels.items()}
     ticks = logged["ticks"]
+    bare = {"ticks": before["ticks"] + after["ticks"], "publish_s": before["publish_s"] + after["publish_s"]}
+    bare_s = before_s + after_s
     bare_us, log_us = bare_s / bare["ticks"] * 1e6, log_s / ticks * 1e6
-    print(f"without log                      {bare_us:8.1f} µs/tick  ({bare['ticks']} ticks, {bare_s:.1f} s)")
+    print(f"without log                      {bare_us:8.1f} µs/tick  ({bare['ticks']} ticks, {bare_s:.1f} s; "
+          f"before {before_s / before['ticks'] * 1e6:.1f}, after {after_s / after['ticks'] * 1e6:.1f})")
     print(f"with log                         {log_us:8.1f} µs/tick  ({ticks} ticks, {log_s:.1f} s, {size_mb:.1f} MB)")
     pub_bare, pub_log = bare["publish_s"] / bare["ticks"] * 1e6, logged["publish_s"] / ticks * 1e6
     print(f"added to the tick's own work     {pub_log - pub_bare:8.1f} µs/tick  (in publish: {pub_log:.1f} with, "

@@ -6,9 +6,9 @@ each sensor frame) under `locokit/<robot_id>/foxglove/...`. Crash safety: the ch
 is written out at least every `flush_interval_s` of wall time and of log time, so a killed
 writer loses at most that much (`locokit log recover` makes the cut file valid again).
 
-`McapRecorder` is the daemon's logger. Its tap only stamps each payload and hands the tick's
-batch, in one pipe write, to a writer process (`python -m deploy.mcap_log`) that owns the
-`McapFile`, so the MCAP records, the Foxglove conversions and the compression run on another
+`McapRecorder` is the daemon's logger. Its tap only stamps each payload and hands a batch of
+ticks (BATCH_S of log time), in one pipe write, to a writer process (`python -m deploy.mcap_log`)
+that owns the `McapFile`, so the MCAP records, the Foxglove conversions and the compression run on another
 core. Measured on the lockstep A1 walk: writing in the tap cost 137 µs per tick, and a writer
 thread was slower still (it contends with the tick for the GIL). If the daemon is killed, the
 writer still finishes the file with everything it was sent.
@@ -38,6 +38,9 @@ from bus.errors import ConfigError
 
 log = logging.getLogger("locokit.log")
 FLUSH_INTERVAL_S = 0.5
+# Ticks sent to the writer per pipe write, in log time: a write per tick cost the lockstep tick ~20 µs,
+# and a daemon killed mid-batch loses at most this much (with the writer's flush: < 1 s in all).
+BATCH_S = 0.1
 CHUNK_BYTES = 256 * 1024
 # Pipe frames: kind, key length, log time (ns), payload length; then the key and the payload.
 _FRAME = struct.Struct("<BHqI")
@@ -191,6 +194,8 @@ class McapRecorder:
         self._batch: list[bytes] = []
         self._closed = False
         self._end_key = topics.key(robot_id, "tick").encode()
+        self._batch_ns = round(BATCH_S * 1e9)
+        self._sent_stamp: int | None = None   # log time of the last pipe write
         self.messages = 0
         self.record_s = 0.0       # time spent in the tap, for the logging benchmark
         self._send(_METADATA, b"", 0, orjson.dumps(metadata))
@@ -209,8 +214,14 @@ class McapRecorder:
                 return
             self._batch += (_FRAME.pack(_MESSAGE, len(k), stamp, len(payload)), k, payload)
             self.messages += 1
-            # The TickRecord is the tick's last message: one write per tick (the rest waits at most a tick).
-            if k == self._end_key or len(self._batch) > 300:
+            # The TickRecord is the tick's last message: a batch always ends with a whole tick.
+            if k == self._end_key:
+                if self._sent_stamp is None:
+                    self._sent_stamp = stamp
+                if stamp - self._sent_stamp >= self._batch_ns:
+                    self._sent_stamp = stamp
+                    self._write_batch()
+            elif len(self._batch) > 3000:  # messages without ticks (a stalled loop): never hold many
                 self._write_batch()
         self.record_s += time.perf_counter() - t0
 
