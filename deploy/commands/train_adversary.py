@@ -47,5 +47,9 @@ def main(argv: list[str]) -> int:
     if not args.no_export:
         from deploy.training.adversary_export import export_trained_adversary
 
-        print(f"exported: {export_trained_adversary(cfg, result.checkpoint)}")
+        # the options that change what is trained belong to the card's command; where files go does not
+        given = {"--policy": args.policy, "--max-iterations": args.max_iterations, "--num-envs": args.num_envs,
+                 "--lipschitz": args.lipschitz, "--seed": args.seed}
+        overrides = " ".join(f"{k} {v}" for k, v in given.items() if v is not None)
+        print(f"exported: {export_trained_adversary(cfg, result.checkpoint, overrides=overrides)}")
     return 0

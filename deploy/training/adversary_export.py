@@ -34,8 +34,12 @@ class _Clamped(torch.nn.Module):
         return torch.maximum(torch.minimum(self.net(x), self.high), self.low)
 
 
-def export_trained_adversary(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path | None = None) -> Path:
-    """Write the adversary and its card into `out_dir` (the config's export_dir); returns the contract's path."""
+def export_trained_adversary(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path | None = None,
+                             overrides: str = "") -> Path:
+    """Write the adversary and its card into `out_dir` (the config's export_dir); returns the contract's path.
+
+    `overrides`: the command-line options that changed what the config trains (e.g. `--max-iterations 500`), for
+    the card's command."""
     out_dir = Path(out_dir or cfg.export_dir)
     module = load_adversary_actor(cfg, checkpoint)
     a = cfg.adversary
@@ -47,7 +51,7 @@ def export_trained_adversary(cfg: AdversaryTrainConfig, checkpoint: Path, out_di
                                 rate_hz=a.rate_hz, obs_clip=cfg.obs_clip,
                                 joint_names=cfg.policy_contract.joint_names if uses_joints else (),
                                 rng=np.random.default_rng(cfg.seed))
-    write_card(cfg, Path(checkpoint), out_dir)
+    write_card(cfg, Path(checkpoint), out_dir, overrides)
     return contract
 
 
@@ -69,7 +73,7 @@ def _rel(path: Path) -> Path:
         return path
 
 
-def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path) -> None:
+def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path, overrides: str = "") -> None:
     infos = torch.load(str(checkpoint), weights_only=False, map_location="cpu").get("infos") or {}
     it = infos.get("iteration")
     line = _log_line(cfg.run_dir, it)
@@ -80,7 +84,8 @@ def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path) -> No
     a = cfg.adversary
     lines = [
         f"# {cfg.name}: a learned adversary against `{_rel(cfg.policy_contract.path)}`", "",
-        f"Trained and exported by `locokit train-adversary --config {_rel(cfg.path)}` (seed {cfg.seed}).", "",
+        f"Trained and exported by `locokit train-adversary --config {_rel(cfg.path)}"
+        f"{' ' + overrides if overrides else ''}` (seed {cfg.seed}).", "",
         "| | |", "| --- | --- |",
         f"| robot | `{cfg.robot_file.name}` ({cfg.robot.name}) |",
         f"| outputs | {', '.join(a.outputs)} at {a.rate_hz:g} Hz"
