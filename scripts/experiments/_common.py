@@ -43,7 +43,8 @@ def parser(description: str) -> argparse.ArgumentParser:
 
 def locokit(*args: Any, log: list[str]) -> None:
     cmd = [str(LOCOKIT), *(str(a) for a in args)]
-    shown = "locokit " + shlex.join(cmd[1:])
+    # the table's commands run from the repository root of any checkout: paths under it are shown relative
+    shown = "locokit " + shlex.join(c.replace(f"{ROOT}/", "") for c in cmd[1:])
     log.append(shown)
     print(f"$ {shown}", flush=True)
     t0 = time.monotonic()
