@@ -120,8 +120,10 @@ def test_the_exported_adversary_reloads_and_reproduces_the_checkpoint(tiny_run, 
     from deploy.training.adversary_trainer import load_adversary_actor
 
     cfg, result = tiny_run
-    contract = export_trained_adversary(cfg, result.checkpoint, tmp_path)
-    assert (tmp_path / "CARD.md").is_file() and (tmp_path / "adversary.pt").stat().st_size < 5e6
+    contract = export_trained_adversary(cfg, result.checkpoint, tmp_path, overrides="--max-iterations 20")
+    assert (tmp_path / "adversary.pt").stat().st_size < 5e6
+    # the card names the command that made it, with the options that changed what the config trains
+    assert "--max-iterations 20` (seed" in (tmp_path / "CARD.md").read_text()
     source = LearnedAdversary(cfg.robot.attack, period_s=0.02, contract=contract)   # golden pair checked
     actor = load_adversary_actor(cfg, result.checkpoint)
     obs = np.random.default_rng(2).normal(size=(32, source.contract.obs_dim)).astype(np.float32)
