@@ -9,7 +9,6 @@ checks the golden pair and loads the contract back before this returns.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +18,7 @@ import torch
 from attacker.adversary_export import export_adversary
 from deploy.training.adversary_config import AdversaryTrainConfig
 from deploy.training.adversary_trainer import load_adversary_actor
+from deploy.training.export import checkpoint_infos, log_line, relative_to_cwd, write_evaluation
 
 CARD = "CARD.md"
 
@@ -55,36 +55,18 @@ def export_trained_adversary(cfg: AdversaryTrainConfig, checkpoint: Path, out_di
     return contract
 
 
-def _log_line(run_dir: Path, iteration: int | None) -> dict[str, Any]:
-    path = run_dir / "progress.jsonl"
-    if iteration is None or not path.is_file():
-        return {}
-    for line in reversed(path.read_text().splitlines()):
-        entry = json.loads(line)
-        if entry.get("iteration") == iteration:
-            return entry
-    return {}
-
-
-def _rel(path: Path) -> Path:
-    try:
-        return path.relative_to(Path.cwd())
-    except ValueError:
-        return path
-
-
 def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path, overrides: str = "") -> None:
-    infos = torch.load(str(checkpoint), weights_only=False, map_location="cpu").get("infos") or {}
+    infos = checkpoint_infos(checkpoint)
     it = infos.get("iteration")
-    line = _log_line(cfg.run_dir, it)
+    line = log_line(cfg.run_dir, it)
     sha = hashlib.sha256(checkpoint.read_bytes()).hexdigest()[:16]
     files = sorted(p for p in out_dir.iterdir() if p.suffix in (".pt", ".toml"))
     sizes = ", ".join(f"`{p.name}` {p.stat().st_size / 1024:.0f} KiB" for p in files)
     env = cfg.envelope
     a = cfg.adversary
     lines = [
-        f"# {cfg.name}: a learned adversary against `{_rel(cfg.policy_contract.path)}`", "",
-        f"Trained and exported by `locokit train-adversary --config {_rel(cfg.path)}"
+        f"# {cfg.name}: a learned adversary against `{relative_to_cwd(cfg.policy_contract.path)}`", "",
+        f"Trained and exported by `locokit train-adversary --config {relative_to_cwd(cfg.path)}"
         f"{' ' + overrides if overrides else ''}` (seed {cfg.seed}).", "",
         "| | |", "| --- | --- |",
         f"| robot | `{cfg.robot_file.name}` ({cfg.robot.name}) |",
@@ -115,8 +97,6 @@ def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path, overr
 
 def write_campaign_evaluation(card: Path, command: str, result: dict[str, Any]) -> None:
     """The campaign that measured the adversary, in its card's evaluation section (replaced if present)."""
-    from deploy.training.export import write_evaluation
-
     w = result["watchdog"]
 
     def s(v: Any) -> str:

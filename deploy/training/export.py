@@ -41,6 +41,14 @@ def task_contract_fields(cfg: TrainConfig) -> dict[str, Any]:
     return fields
 
 
+def relative_to_cwd(path: Path) -> Path:
+    """`path` as a card shows it: relative to the working directory when it lies under it."""
+    try:
+        return path.relative_to(Path.cwd())
+    except ValueError:
+        return path
+
+
 def checkpoint_infos(checkpoint: Path) -> dict[str, Any]:
     return torch.load(str(checkpoint), weights_only=False, map_location="cpu").get("infos") or {}
 
@@ -53,9 +61,10 @@ def export_checkpoint(cfg: TrainConfig, checkpoint: Path, out_dir: Path | None =
     return written
 
 
-def _last_log_line(run_dir: Path, iteration: int) -> dict[str, Any]:
+def log_line(run_dir: Path, iteration: int | None) -> dict[str, Any]:
+    """The training log's line for `iteration` in `run_dir` ({} when there is none)."""
     path = run_dir / "progress.jsonl"
-    if not path.is_file():
+    if iteration is None or not path.is_file():
         return {}
     for line in reversed(path.read_text().splitlines()):
         entry = json.loads(line)
@@ -67,11 +76,8 @@ def _last_log_line(run_dir: Path, iteration: int) -> dict[str, Any]:
 def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
     infos = checkpoint_infos(checkpoint)
     it = infos.get("iteration")
-    line = _last_log_line(cfg.run_dir, it) if it is not None else {}
-    try:
-        config = cfg.path.relative_to(Path.cwd())
-    except ValueError:
-        config = cfg.path
+    line = log_line(cfg.run_dir, it)
+    config = relative_to_cwd(cfg.path)
     files = sorted(p for p in out_dir.iterdir() if p.suffix in (".pt", ".onnx", ".toml"))
     sizes = ", ".join(f"`{p.name}` {p.stat().st_size / 1024:.0f} KiB" for p in files)
     sha = hashlib.sha256(checkpoint.read_bytes()).hexdigest()[:16]

@@ -204,25 +204,18 @@ def robustify(cfg: RobustifyConfig, *, progress: bool = True):
                                       "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}})
 
 
-def _rel(path: Path) -> Path:
-    try:
-        return path.relative_to(Path.cwd())
-    except ValueError:
-        return path
-
-
 def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
     """The finetuned policy as a trained one is exported (TorchScript, ONNX, contracts, card), and the card
     says it was robustified, against what and from what."""
-    from deploy.training.export import CARD, export_checkpoint
+    from deploy.training.export import CARD, export_checkpoint, relative_to_cwd
 
     written = export_checkpoint(cfg.train, checkpoint)
     card = cfg.train.export_dir / CARD
-    config = _rel(cfg.path)
+    config = relative_to_cwd(cfg.path)
     lines = card.read_text().splitlines()
     first = next(i for i, ln in enumerate(lines) if ln.startswith("Trained and exported by"))
     lines[first] = (f"Finetuned and exported by `locokit robustify --config {config}` (seed {cfg.file.seed}), on the "
-                     f"task, rewards and PPO of `{_rel(cfg.train.path)}`.")
+                     f"task, rewards and PPO of `{relative_to_cwd(cfg.train.path)}`.")
     text = "\n".join(lines) + "\n"
     text += (f"\nRobustified from `{cfg.policy_contract.name}` in `{cfg.policy_contract.parent.name}` against "
              f"`{cfg.adversary.path.parent.name}/{cfg.adversary.path.name}`: {cfg.file.adversary_fraction:.0%} of the "
