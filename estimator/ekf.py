@@ -75,6 +75,15 @@ _EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
 _SKEW_OF = -_EPS.transpose(2, 0, 1).reshape(3, 9)
 
 
+def all_finite(*arrays: np.ndarray) -> bool:
+    """No NaN or infinity in any of these small arrays: either spoils their sum, taken on Python floats (which
+    costs less than numpy's reduce for a few values)."""
+    total = 0.0
+    for a in arrays:
+        total += sum(a.ravel().tolist())
+    return math.isfinite(total)
+
+
 def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
     w, x, y, z = q_wxyz.tolist()
     return pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
@@ -301,10 +310,8 @@ class LegOdometryEKF:
         self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
 
     def finite(self) -> bool:
-        # any NaN or infinity in the covariance or the state spoils this one sum (small arrays on Python floats,
-        # which costs less than numpy's reduce)
-        return math.isfinite(np.add.reduce(self.kf.P, None) + sum(self.rot.ravel().tolist()) + sum(self.vel.tolist())
-                             + sum(self.pos.tolist()) + sum(self.gyro_bias.tolist()) + sum(self.accel_bias.tolist()))
+        return math.isfinite(np.add.reduce(self.kf.P, None)) and all_finite(
+            self.rot, self.vel, self.pos, self.gyro_bias, self.accel_bias)
 
     @property
     def velocity_std(self) -> np.ndarray:

@@ -16,7 +16,7 @@ import numpy as np
 from bus.joint_order import JointOrder
 from bus.messages import SensorFrame, StateEstimate
 from estimator.contact import ContactConfig, ContactDetector, foot_forces
-from estimator.ekf import FilterNoise, LegOdometryEKF, matrix_to_quat, quat_to_matrix
+from estimator.ekf import FilterNoise, LegOdometryEKF, all_finite, matrix_to_quat, quat_to_matrix
 from estimator.kinematics import LegKinematics
 
 
@@ -78,8 +78,8 @@ class LegOdometryEstimator:
     def update(self, frame: SensorFrame) -> StateEstimate:
         order = self._order.indices(frame.joint_names)
         q, dq, tau = frame.q[order], frame.dq[order], frame.tau[order]
-        gyro_ok = _finite(frame.gyro, frame.accel)
-        joints_ok = _finite(q, dq, tau)
+        gyro_ok = all_finite(frame.gyro, frame.accel)
+        joints_ok = all_finite(q, dq, tau)
         w, x, y, z = frame.imu_quat.tolist()
         quat_ok = math.isfinite(w + x + y + z) and w * w + x * x + y * y + z * z > 0.25
         self.rejected += (not gyro_ok) + (not joints_ok) + (not quat_ok)
@@ -210,11 +210,3 @@ class LegOdometryEstimator:
             nis_mean=self._nis_mean, gated=gated, rejected=self.rejected, foot_force=self._force,
             velocity_std=vel_std, gyro_bias=ekf.gyro_bias, accel_bias=ekf.accel_bias,
         )
-
-
-def _finite(*arrays: np.ndarray) -> bool:
-    # a NaN or infinity spoils the sum; on Python floats it costs half of numpy's reduce over a few values
-    total = 0.0
-    for a in arrays:
-        total += sum(a.tolist())
-    return math.isfinite(total)

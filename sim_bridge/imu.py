@@ -62,6 +62,11 @@ class ImuModel:
     def __init__(self, noise: ImuNoise, rng: np.random.Generator) -> None:
         self.noise = noise
         self._rng = rng
+        n = noise
+        # scales of measure()'s draw: bias walks and yaw drift (set per dt), gyro and accel noise, tilt
+        self._scales = np.concatenate([np.zeros(7), np.full(3, n.gyro_noise_std), np.full(3, n.accel_noise_std),
+                                       np.full(3, n.orientation_noise_std)])
+        self._root_dt = math.nan   # the dt the walk scales are set for
         self.reset()
 
     def reset(self) -> None:
@@ -70,10 +75,6 @@ class ImuModel:
         self.gyro_bias = on * rng.normal(0.0, n.gyro_bias_std, 3)
         self.accel_bias = on * rng.normal(0.0, n.accel_bias_std, 3)
         self.yaw_error = 0.0
-        # scales of measure()'s draw: bias walks (set per dt), yaw drift, gyro and accel noise, tilt
-        self._scales = np.concatenate([np.zeros(7), np.full(3, n.gyro_noise_std), np.full(3, n.accel_noise_std),
-                                       np.full(3, n.orientation_noise_std)])
-        self._root_dt = math.nan
 
     def measure(
         self, quat_wxyz: np.ndarray, gyro: np.ndarray, accel: np.ndarray, dt_s: float
