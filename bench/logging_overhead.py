@@ -10,8 +10,8 @@ records are in the file (sensors, state, joint_command, status, tick: one each p
 
 Two costs are printed: the work logging adds to the tick itself (time inside the bus's publish:
 encoding what nobody else listened to, plus the tap that hands it to the writer), measured
-directly; and the difference in loop wall time, which also carries the writer process's use of
-the other core (on this shared 2-vCPU VM the two are not independent) and the run-to-run noise.
+directly; and the difference in loop wall time, which also carries what encoding does to the
+tick's cache (the same messages encode twice as fast back to back) and the run-to-run noise.
 
     .venv/bin/python bench/logging_overhead.py [--duration 600]
 """

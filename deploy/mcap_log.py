@@ -28,6 +28,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from time import perf_counter
 from typing import Any, BinaryIO
 
 import orjson
@@ -44,6 +45,7 @@ BATCH_S = 0.1
 CHUNK_BYTES = 256 * 1024
 # Pipe frames: kind, key length, log time (ns), payload length; then the key and the payload.
 _FRAME = struct.Struct("<BHqI")
+_FRAME_HEAD, _FRAME_TAIL = struct.Struct("<BH"), struct.Struct("<qI")  # the same frame in two parts
 _MESSAGE, _METADATA = 0, 1
 PIPE_BYTES = 1 << 20        # the pipe's size (Linux F_SETPIPE_SZ; the default max): ~125 lockstep ticks
 WRITER_POLL_S = 0.01
@@ -100,14 +102,23 @@ class McapFile:
         self._flushed_log: int | None = None
         self.messages = 0
         self.flushes = 0
+        self.foxglove_skipped = 0   # sensors / state messages too malformed to convert
         self._closed = False
 
     def add(self, key: str, log_time_ns: int, payload: bytes) -> None:
         self._write(key, log_time_ns, payload)
-        if key == self._keys["state"]:
-            self._foxglove_tf(log_time_ns, payload)
-        elif key == self._keys["sensors"]:
-            self._foxglove_joints(log_time_ns, payload)
+        convert = (self._foxglove_tf if key == self._keys["state"]
+                   else self._foxglove_joints if key == self._keys["sensors"] else None)
+        if convert is not None:
+            try:
+                convert(log_time_ns, payload)
+            except (orjson.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                # A malformed message on the bus is recorded as it came, without its Foxglove twin;
+                # it must not end the log.
+                self.foxglove_skipped += 1
+                if self.foxglove_skipped == 1:
+                    log.warning("log %s: no Foxglove message for a malformed %s (%s: %s); recorded as is",
+                                self.path, key, type(exc).__name__, exc)
         if self._flushed_log is None:
             self._flushed_log = log_time_ns
         if (log_time_ns - self._flushed_log) * 1e-9 >= self._flush_interval_s:
@@ -193,7 +204,8 @@ class McapRecorder:
         self._lock = threading.Lock()
         self._batch: list[bytes] = []
         self._closed = False
-        self._end_key = topics.key(robot_id, "tick").encode()
+        self._end_key = topics.key(robot_id, "tick")
+        self._heads: dict[str, tuple[bytes, bytes]] = {}  # per key: the frame's kind and key length, the key
         self._batch_ns = round(BATCH_S * 1e9)
         self._sent_stamp: int | None = None   # log time of the last pipe write
         self.messages = 0
@@ -206,24 +218,27 @@ class McapRecorder:
         transport.tap(f"{topics.PREFIX}/{robot_id}", self._record)
 
     def _record(self, key: str, payload: bytes) -> None:
-        t0 = time.perf_counter()
-        k = key.encode()
+        t0 = perf_counter()
+        head = self._heads.get(key)
+        if head is None:
+            k = key.encode()
+            head = self._heads[key] = (_FRAME_HEAD.pack(_MESSAGE, len(k)), k)
         stamp = int(self._now() * 1e9)
         with self._lock:
             if self._closed:
                 return
-            self._batch += (_FRAME.pack(_MESSAGE, len(k), stamp, len(payload)), k, payload)
+            self._batch += (head[0], _FRAME_TAIL.pack(stamp, len(payload)), head[1], payload)
             self.messages += 1
             # The TickRecord is the tick's last message: a batch always ends with a whole tick.
-            if k == self._end_key:
+            if key == self._end_key:
                 if self._sent_stamp is None:
                     self._sent_stamp = stamp
                 if stamp - self._sent_stamp >= self._batch_ns:
                     self._sent_stamp = stamp
                     self._write_batch()
-            elif len(self._batch) > 3000:  # messages without ticks (a stalled loop): never hold many
+            elif len(self._batch) > 4000:  # messages without ticks (a stalled loop): never hold many
                 self._write_batch()
-        self.record_s += time.perf_counter() - t0
+        self.record_s += perf_counter() - t0
 
     def _send(self, kind: int, key: bytes, stamp: int, payload: bytes) -> None:
         with self._lock:

@@ -49,3 +49,17 @@ def test_tap_sees_payloads_under_its_prefix_only():
         bus.publish(key("a1", "twist"), sample_message(TwistCommand))
         bus.publish(key("go1", "twist"), sample_message(TwistCommand))
     assert seen == ["locokit/a1/twist"]
+
+
+def test_a_subscriber_or_tap_added_after_publishing_starts_receives_from_then_on():
+    seen = []
+    with InProcessTransport() as bus:
+        twist = key("a1", "twist")
+        bus.publish(twist, sample_message(TwistCommand))   # nobody listens: the route is empty
+        inbox = bus.subscribe(twist, TwistCommand, keep="all")
+        bus.publish(twist, sample_message(TwistCommand))
+        bus.tap("locokit/a1", lambda k, p: seen.append(k))
+        bus.publish(twist, sample_message(TwistCommand))
+        bus.publish_payload(twist, b"{")
+    assert len(inbox.take()) == 2 and inbox.malformed == 1
+    assert seen == [twist, twist]
