@@ -4,7 +4,9 @@ The frames come from a lockstep walk of the default A1 policy (mixed commands, I
 `LegOdometryEstimator.update(frame)` is timed back to back, three passes, garbage collection
 frozen as in the daemon. Baselines measured in the same run, for the ratios: the leg kinematics
 alone (Pinocchio), and filterpy's predict + a 9-row update on the same 15-state filter alone.
-Target: update p99 <= 200 us.
+Also printed: each frame's fastest of the three passes (the same work each time), whose percentiles
+are the update's own cost without the interruptions of a shared VM. Target: update p99 <= 200 us,
+judged on all passes.
 
     .venv/bin/python bench/estimator_update.py [--config configs/a1_sim.toml] [--seconds 30]
 """
@@ -76,12 +78,17 @@ def main() -> None:
         kinematics.append(timed(lambda qd: kin.evaluate(*qd), joints))
         ekf.reset(np.eye(3), np.zeros(3))
         kalman.append(timed(filter_only, frames))
+    # Every pass does the same work frame by frame: a frame's fastest pass is its cost without this VM's
+    # interruptions, which land on different frames in different passes.
+    best = np.min(update, axis=0)
     update, kinematics, kalman = (np.concatenate(x) for x in (update, kinematics, kalman))
     print(f"estimator update, {cfg.robot.name}, {len(frames)} frames x 3 passes:")
     for name, x in (("update (all of it)", update), ("  kinematics alone", kinematics),
                     ("  filterpy predict+update alone", kalman)):
         print(f"  {name:<32} p50 {np.percentile(x, 50):7.1f} us   p99 {np.percentile(x, 99):7.1f} us   "
               f"max {x.max():8.1f} us")
+    print(f"  {'per frame, its fastest pass':<32} p50 {np.percentile(best, 50):7.1f} us   "
+          f"p99 {np.percentile(best, 99):7.1f} us   max {best.max():8.1f} us")
     p99 = np.percentile(update, 99)
     print(f"ratios (p50): update / kinematics {np.median(update) / np.median(kinematics):.1f}x, "
           f"update / filter {np.median(update) / np.median(kalman):.1f}x")
