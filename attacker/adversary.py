@@ -19,8 +19,9 @@ import numpy as np
 
 from attacker.adversary_contract import AdversaryContract, AdversaryTerm, load_adversary_contract
 from attacker.envelope import AttackVector, EnvelopeConfig
-from attacker.observation import AttackObservation, heading, projected_gravity
+from attacker.observation import AttackObservation, heading
 from bus.errors import ContractError
+from bus.quaternion import projected_gravity
 
 # A rate whose period is within this of a whole number of proposal periods counts as one.
 _RATE_TOL = 1e-6

@@ -63,13 +63,6 @@ def observation_from_bus(estimate: StateEstimate, frame: SensorFrame,
     )
 
 
-def projected_gravity(quat_wxyz: np.ndarray) -> np.ndarray:
-    """Unit gravity (0, 0, -1) of the world expressed in the base frame; `quat_wxyz` rotates base to world."""
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    # R^T @ (0, 0, -1) is minus the third row of R
-    return np.array([2.0 * (w * y - x * z), -2.0 * (y * z + w * x), 2.0 * (x * x + y * y) - 1.0])
-
-
 def heading(quat_wxyz: np.ndarray) -> np.ndarray:
     """(cos ψ, sin ψ) of the yaw ψ of base-to-world quaternions (..., 4): the base's x axis in the world's x-y."""
     w, x, y, z = np.moveaxis(np.asarray(quat_wxyz, dtype=float), -1, 0)

@@ -36,10 +36,11 @@ from bus.messages import (
     TickRecord,
     TwistCommand,
 )
+from bus.quaternion import tilt_rad
 from deploy.clock import Clock
 from deploy.config import SIM_BRIDGES, RunConfig
 from deploy.modes import ModeMachine
-from deploy.observation import ObservationBuilder, tilt_rad
+from deploy.observation import ObservationBuilder
 from deploy.operator import OperatorGate
 from deploy.run_stats import RunStats
 from deploy.watchdog import Trip, Watchdog

@@ -7,36 +7,16 @@ of preallocated array operations: it runs every tick, up to 1.5 kHz in lockstep 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import numpy as np
 
 from bus.errors import ContractError
+from bus.quaternion import gravity_in_base
 from deploy.contract import PolicyContract
 
 # Term name -> position in the tuple of sources `build` assembles each tick.
 _SOURCES = ("base_lin_vel", "base_ang_vel", "projected_gravity", "commands", "dof_pos", "dof_vel", "actions")
-
-
-def projected_gravity(quat_wxyz: np.ndarray | Sequence[float]) -> np.ndarray:
-    """Unit gravity (0, 0, -1) of the world frame expressed in the base frame, from the base orientation.
-
-    `quat_wxyz` rotates base-frame vectors into the world frame. It is used as given: a
-    non-unit quaternion yields a non-unit vector rather than being silently repaired.
-    """
-    return np.array(_gravity_b(*(float(v) for v in quat_wxyz)))
-
-
-def tilt_rad(quat_wxyz: np.ndarray | Sequence[float]) -> float:
-    """Angle between the base z axis and the world z axis (0 upright, pi upside down)."""
-    cos_tilt = -_gravity_b(*(float(v) for v in quat_wxyz))[2]
-    return math.acos(max(-1.0, min(1.0, cos_tilt)))
-
-
-def _gravity_b(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    # R^T @ (0, 0, -1) is minus the third row of R; plain floats beat numpy for three numbers.
-    return (2.0 * (w * y - x * z), -2.0 * (y * z + w * x), 2.0 * (x * x + y * y) - 1.0)
 
 
 class ObservationBuilder:
@@ -111,7 +91,7 @@ class ObservationBuilder:
         sources = (
             base_lin_vel_body,
             base_ang_vel_body,
-            _gravity_b(w, x, y, z),
+            gravity_in_base(w, x, y, z),
             command_vxvywz,
             q[self._perm] - self._default,
             dq[self._perm],

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from bus.messages import Event, GroundTruth
-from deploy.observation import tilt_rad
+from bus.quaternion import tilt_rad
 
 
 def _percentiles(values: list[float]) -> dict[str, float]:

@@ -89,31 +89,6 @@ def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
     return pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
 
 
-def matrix_to_quat(r: np.ndarray) -> np.ndarray:
-    """(w, x, y, z), w >= 0."""
-    # Eigen's conversion (what pin.Quaternion(r) runs), on Python floats: half the cost of the binding
-    m = r.tolist()
-    trace = m[0][0] + m[1][1] + m[2][2]
-    if trace > 0.0:
-        t = math.sqrt(trace + 1.0)
-        w = 0.5 * t
-        t = 0.5 / t
-        xyz = [(m[2][1] - m[1][2]) * t, (m[0][2] - m[2][0]) * t, (m[1][0] - m[0][1]) * t]
-    else:
-        i = 1 if m[1][1] > m[0][0] else 0
-        i = 2 if m[2][2] > m[i][i] else i
-        j, k = (i + 1) % 3, (i + 2) % 3
-        t = math.sqrt(m[i][i] - m[j][j] - m[k][k] + 1.0)
-        xyz = [0.0, 0.0, 0.0]
-        xyz[i] = 0.5 * t
-        t = 0.5 / t
-        w = (m[k][j] - m[j][k]) * t
-        xyz[j] = (m[j][i] + m[i][j]) * t
-        xyz[k] = (m[k][i] + m[i][k]) * t
-    x, y, z = xyz
-    return np.array([w, x, y, z]) if w >= 0 else np.array([-w, -x, -y, -z])
-
-
 @dataclass(slots=True)
 class Measurement:
     """Fixed slots of three rows each: one per foot, then the attitude. `offered` says which hold data.

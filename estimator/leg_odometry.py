@@ -13,10 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from bus import quaternion
 from bus.joint_order import JointOrder
 from bus.messages import SensorFrame, StateEstimate
 from estimator.contact import ContactConfig, ContactDetector, foot_forces
-from estimator.ekf import FilterNoise, LegOdometryEKF, all_finite, matrix_to_quat, quat_to_matrix
+from estimator.ekf import FilterNoise, LegOdometryEKF, all_finite, quat_to_matrix
 from estimator.kinematics import LegKinematics
 
 
@@ -203,7 +204,7 @@ class LegOdometryEstimator:
         rot = ekf.rot
         return StateEstimate(
             # the filter and the detector replace these arrays every step, so they are not copied
-            t=frame.t, tick=frame.tick, base_pos=ekf.pos, base_quat=matrix_to_quat(rot),
+            t=frame.t, tick=frame.tick, base_pos=ekf.pos, base_quat=quaternion.from_matrix(rot),
             base_lin_vel_world=ekf.vel, base_lin_vel_body=ekf.vel.dot(rot),
             base_ang_vel_body=self._gyro - ekf.gyro_bias, foot_names=self.kin.foot_names,
             foot_contact=self.contacts.contact, estimator="ekf", healthy=healthy, nis=self._last_nis,

@@ -23,7 +23,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from hw_bridge.imu_common import STANDARD_GRAVITY, quat_to_matrix
+from bus.quaternion import to_matrix as quat_to_matrix
+from hw_bridge.imu_common import STANDARD_GRAVITY
 from hw_bridge.imu_mip import MipFrames, encode_filter_quaternion, encode_imu_packet
 
 Motion = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray]]   # t -> (quat, gyro, accel)

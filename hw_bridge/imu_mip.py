@@ -38,16 +38,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus.errors import BridgeError
-from hw_bridge.imu_common import (
-    STANDARD_GRAVITY,
-    ImuStats,
-    LatestImu,
-    NewestReading,
-    Reading,
-    matrix_to_quat,
-    quat_conjugate,
-    quat_multiply,
-)
+from bus.quaternion import conjugate as quat_conjugate
+from bus.quaternion import from_matrix as matrix_to_quat
+from bus.quaternion import multiply as quat_multiply
+from hw_bridge.imu_common import STANDARD_GRAVITY, ImuStats, LatestImu, NewestReading, Reading
 
 log = logging.getLogger("locokit.hw_bridge.imu")
 

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus.quaternion import multiply as quat_multiply
+
 
 @dataclass(frozen=True, slots=True)
 class ImuNoise:
@@ -31,21 +33,6 @@ class ImuNoise:
             value = getattr(self, name)
             if not isinstance(value, bool) and not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"imu_noise.{name}: expected a finite value >= 0, got {value}")
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of (w, x, y, z) quaternions."""
-    # on Python floats: the same numbers as numpy's scalars, at a fraction of their cost per operation
-    w1, x1, y1, z1 = a.tolist()
-    w2, x2, y2, z2 = b.tolist()
-    return np.array(
-        [
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
-    )
 
 
 def quat_from_rotvec(v: np.ndarray) -> np.ndarray:

@@ -15,10 +15,11 @@ import torch
 
 from attacker.adversary_export import export_random_adversary
 from attacker.envelope import EnvelopeConfig
-from attacker.observation import AttackObservation, observation_from_bus, projected_gravity
+from attacker.observation import AttackObservation, observation_from_bus
 from attacker.sources import make_source
 from bus.errors import ContractError
 from bus.messages import SensorFrame, StateEstimate, TwistCommand
+from bus.quaternion import projected_gravity
 from tests.samples import A1_DEFAULTS, A1_JOINTS, sample_message
 
 torch.set_num_threads(1)

@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import tomli_w
 
+from bus.quaternion import projected_gravity
 from deploy.contract import PolicyContract, load_contract
 from deploy.export import legged_gym_fields
-from deploy.observation import ObservationBuilder, projected_gravity
+from deploy.observation import ObservationBuilder
 from tests.samples import A1_DEFAULTS
 from tests.samples import A1_JOINTS as A1
 
@@ -160,7 +161,7 @@ def test_wrong_joint_count_is_refused(tmp_path: Path) -> None:
 
 
 def test_tilt_is_the_angle_of_the_base_z_axis_from_vertical():
-    from deploy.observation import tilt_rad
+    from bus.quaternion import tilt_rad
 
     assert tilt_rad([1.0, 0.0, 0.0, 0.0]) == 0.0
     half = np.sqrt(0.5)

@@ -11,11 +11,12 @@ import pytest
 
 from bus import topics
 from bus.messages import Event, GroundTruth, SensorFrame, StateEstimate
+from bus.quaternion import from_matrix as matrix_to_quat
 from deploy.config import load_run_config
 from deploy.daemon import Daemon
 from deploy.estimator_eval import TARGETS, accuracy_run, rpy, walk_run
 from deploy.stack import build_stack, make_estimator
-from estimator.ekf import FilterNoise, LegOdometryEKF, matrix_to_quat
+from estimator.ekf import FilterNoise, LegOdometryEKF
 
 A1 = Path(__file__).resolve().parents[2] / "configs" / "a1_sim.toml"
 

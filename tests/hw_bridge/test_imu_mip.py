@@ -8,7 +8,10 @@ import struct
 import numpy as np
 import pytest
 
-from hw_bridge.imu_common import STANDARD_GRAVITY, matrix_to_quat, quat_multiply, quat_to_matrix
+from bus.quaternion import from_matrix as matrix_to_quat
+from bus.quaternion import multiply as quat_multiply
+from bus.quaternion import to_matrix as quat_to_matrix
+from hw_bridge.imu_common import STANDARD_GRAVITY
 from hw_bridge.imu_mip import (
     MipAssembler,
     MipFrames,
