@@ -31,18 +31,20 @@ class InProcessTransport:
         self._closed = False
 
     def _route(self, bus_key: str) -> tuple[tuple[Inbox, ...], tuple[RawCallback, ...]]:
-        route = (tuple(self._inboxes.get(bus_key, ())),
-                 tuple(callback for prefix, callback in self._taps if _under(bus_key, prefix)))
-        self._routes[bus_key] = route
+        route = self._routes.get(bus_key)
+        if route is None:
+            route = self._routes[bus_key] = (
+                tuple(self._inboxes.get(bus_key, ())),
+                tuple(callback for prefix, callback in self._taps if _under(bus_key, prefix)))
         return route
 
     def publish(self, bus_key: str, msg: object) -> None:
-        inboxes, taps = self._routes.get(bus_key) or self._route(bus_key)
+        inboxes, taps = self._route(bus_key)
         if inboxes or taps:
             self._deliver(bus_key, encode(msg), inboxes, taps)
 
     def publish_payload(self, bus_key: str, payload: bytes) -> None:
-        self._deliver(bus_key, payload, *(self._routes.get(bus_key) or self._route(bus_key)))
+        self._deliver(bus_key, payload, *self._route(bus_key))
 
     def _deliver(self, bus_key: str, payload: bytes, inboxes: tuple[Inbox, ...],
                  taps: tuple[RawCallback, ...]) -> None:

@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus.quaternion import gravity_in_base
+
 RULES = ("tilt", "ang_rate", "fall_predict", "joint_limit", "torque", "stale_sensors", "stale_command",
          "bridge_fault", "non_finite", "overrun", "estimator", "heartbeat", "operator", "exception")
 # Rules whose cause is a condition that can still hold when the operator asks for a reset.
@@ -93,8 +95,7 @@ def tilt_and_rate(quat_wxyz: np.ndarray, ang_vel_b: np.ndarray) -> tuple[float, 
     With g the world's down axis in the base frame, dg/dt = g × ω, and cos(tilt) = -g_z, so
     d(tilt)/dt = (g_x ω_y - g_y ω_x) / sin(tilt): the gyro's rate, with no finite-difference lag.
     """
-    w, x, y, z = (float(v) for v in quat_wxyz)
-    gx, gy, gz = 2.0 * (w * y - x * z), -2.0 * (y * z + w * x), 2.0 * (x * x + y * y) - 1.0
+    gx, gy, gz = gravity_in_base(*(float(v) for v in quat_wxyz))
     tilt = math.acos(max(-1.0, min(1.0, -gz)))
     s = math.hypot(gx, gy)
     rate = (gx * float(ang_vel_b[1]) - gy * float(ang_vel_b[0])) / s if s > 1e-6 else 0.0

@@ -23,7 +23,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from bus.quaternion import to_matrix as quat_to_matrix
+from bus import quaternion
 from hw_bridge.imu_common import STANDARD_GRAVITY
 from hw_bridge.imu_mip import MipFrames, encode_filter_quaternion, encode_imu_packet
 
@@ -34,7 +34,7 @@ def still(roll_rad: float = 0.0, pitch_rad: float = 0.0) -> Motion:
     """A base at rest, tilted by roll then pitch: gravity's reaction (+g up) seen in the base frame."""
     cr, sr, cp, sp = math.cos(roll_rad / 2), math.sin(roll_rad / 2), math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
     quat = np.array([cp * cr, cp * sr, sp * cr, -sp * sr])   # q = q_pitch(y) ⊗ q_roll(x)
-    accel = quat_to_matrix(quat).T @ np.array([0.0, 0.0, STANDARD_GRAVITY])
+    accel = quaternion.to_matrix(quat).T @ np.array([0.0, 0.0, STANDARD_GRAVITY])
     return lambda t: (quat, np.zeros(3), accel)
 
 

@@ -37,10 +37,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus import quaternion
 from bus.errors import BridgeError
-from bus.quaternion import conjugate as quat_conjugate
-from bus.quaternion import from_matrix as matrix_to_quat
-from bus.quaternion import multiply as quat_multiply
 from hw_bridge.imu_common import STANDARD_GRAVITY, ImuStats, LatestImu, NewestReading, Reading
 
 log = logging.getLogger("locokit.hw_bridge.imu")
@@ -232,15 +230,15 @@ class MipFrames:
 
     def __init__(self, base_from_sensor: np.ndarray = FLIP_YZ) -> None:
         self.r_bs = check_rotation(base_from_sensor, "base_from_sensor")
-        self._q_bs = matrix_to_quat(self.r_bs)
-        self._q_sb = quat_conjugate(self._q_bs)
-        self._q_wn = matrix_to_quat(FLIP_YZ)   # NED -> world (x north, y west, z up)
-        self._q_nw = quat_conjugate(self._q_wn)
+        self._q_bs = quaternion.from_matrix(self.r_bs)
+        self._q_sb = quaternion.conjugate(self._q_bs)
+        self._q_wn = quaternion.from_matrix(FLIP_YZ)   # NED -> world (x north, y west, z up)
+        self._q_nw = quaternion.conjugate(self._q_wn)
 
     def to_project(self, quat_ned: np.ndarray, gyro: np.ndarray, accel_g: np.ndarray,
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(base in world quaternion, base-frame gyro rad/s, base-frame accel m/s²)."""
-        q = quat_multiply(quat_multiply(self._q_wn, quat_ned), self._q_sb)
+        q = quaternion.multiply(quaternion.multiply(self._q_wn, quat_ned), self._q_sb)
         norm = math.sqrt(float(q @ q))
         if norm > 0:
             q = q / norm
@@ -249,7 +247,7 @@ class MipFrames:
     def to_mip(self, quat: np.ndarray, gyro: np.ndarray, accel: np.ndarray,
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The inverse: (sensor in NED quaternion, sensor-frame gyro rad/s, sensor-frame accel g)."""
-        q = quat_multiply(quat_multiply(self._q_nw, quat), self._q_bs)
+        q = quaternion.multiply(quaternion.multiply(self._q_nw, quat), self._q_bs)
         return q, self.r_bs.T @ gyro, self.r_bs.T @ accel / STANDARD_GRAVITY
 
 

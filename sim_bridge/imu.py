@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bus.quaternion import multiply as quat_multiply
+from bus import quaternion
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,6 +86,6 @@ class ImuModel:
         accel_m = accel + self.accel_bias + z[10:13]
         tilt = z[13:16]
         # The yaw error is about world z (left multiply); the small noise about the body axes.
-        q = quat_multiply(quat_from_rotvec(np.array([0.0, 0.0, self.yaw_error])), quat_wxyz)
-        q = quat_multiply(q, quat_from_rotvec(tilt))
+        q = quaternion.multiply(quat_from_rotvec(np.array([0.0, 0.0, self.yaw_error])), quat_wxyz)
+        q = quaternion.multiply(q, quat_from_rotvec(tilt))
         return q / np.linalg.norm(q), gyro_m, accel_m

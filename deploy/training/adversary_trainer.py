@@ -205,14 +205,25 @@ def smoothness(applied: np.ndarray, alive: np.ndarray, limit: np.ndarray, dt: fl
             "high_freq_share": high / total if total > 0 else 0.0}
 
 
-def evaluate_in_batch(cfg: AdversaryTrainConfig, actor: torch.nn.Module | None, *, num_envs: int = 256,
-                      seed: int = 12345) -> dict[str, Any]:
-    """One episode per environment with the deterministic actor (None: no attack): share that fell, time to fall.
+@dataclass(frozen=True, slots=True)
+class BatchEpisodes:
+    """One deterministic episode per environment of the batch, as `run_batch_episodes` recorded it."""
 
-    A quick figure on the training physics; `locokit campaign` is the one that counts (the daemon's own loop).
-    """
+    commands: np.ndarray        # (n, 3) the command each episode walked (vx, vy, wz)
+    fell: np.ndarray            # (n,) bool
+    time_to_fall_s: np.ndarray  # (n,) NaN where the robot did not fall
+    applied: np.ndarray         # (ticks, n, outputs) the applied attack, every tick
+    alive: np.ndarray           # (ticks, n) bool: the episode was still running at that tick
+    limit: np.ndarray           # (outputs,) each output's range
+    tick_s: float
+
+
+def run_batch_episodes(cfg: AdversaryTrainConfig, actor: Callable[[torch.Tensor], torch.Tensor] | None, *,
+                       num_envs: int = 256, seed: int = 12345) -> BatchEpisodes:
+    """One episode per environment with the deterministic `actor` (None: no attack), on the training physics."""
     env = AdversaryEnv(cfg, num_envs=num_envs, seed=seed)
     env.record = []
+    commands = env.env.commands.copy()
     fell, t_fall = np.zeros(num_envs, bool), np.full(num_envs, np.nan)
     ended = np.zeros(num_envs, bool)
     trace, alive = [], []
@@ -231,6 +242,17 @@ def evaluate_in_batch(cfg: AdversaryTrainConfig, actor: torch.nn.Module | None, 
         ended |= dones.numpy()
         if ended.all():
             break
-    return {"episodes": num_envs, "falls": int(fell.sum()), "fall_rate": float(fell.mean()),
-            "time_to_fall_mean_s": float(np.nanmean(t_fall)) if fell.any() else None,
-            **smoothness(np.array(trace), np.array(alive), env.limit[env.index], env.env.dt)}
+    return BatchEpisodes(commands=commands, fell=fell, time_to_fall_s=t_fall, applied=np.array(trace),
+                         alive=np.array(alive), limit=env.limit[env.index], tick_s=env.env.dt)
+
+
+def evaluate_in_batch(cfg: AdversaryTrainConfig, actor: torch.nn.Module | None, *, num_envs: int = 256,
+                      seed: int = 12345) -> dict[str, Any]:
+    """One episode per environment with the deterministic actor (None: no attack): share that fell, time to fall.
+
+    A quick figure on the training physics; `locokit campaign` is the one that counts (the daemon's own loop).
+    """
+    e = run_batch_episodes(cfg, actor, num_envs=num_envs, seed=seed)
+    return {"episodes": num_envs, "falls": int(e.fell.sum()), "fall_rate": float(e.fell.mean()),
+            "time_to_fall_mean_s": float(np.nanmean(e.time_to_fall_s)) if e.fell.any() else None,
+            **smoothness(e.applied, e.alive, e.limit, e.tick_s)}

@@ -19,7 +19,7 @@ import torch
 from _common import ROBOTS, ROOT, RUNS, campaign, derived_config, parser, train_adversary, write
 
 from deploy.training.adversary_config import load_adversary_config
-from deploy.training.adversary_env import AdversaryEnv
+from deploy.training.adversary_trainer import run_batch_episodes
 
 BEST = {"anymal_c": ("configs/attack/anymal_c_base_force_alive_only.toml",
                      "configs/adversaries/anymal_c_base_force_alive_only/adversary.toml")}
@@ -50,23 +50,6 @@ def mirror_maps(cfg) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         sign += s
         offset += term.size
     return torch.tensor(perm), torch.tensor(sign, dtype=torch.float32), torch.tensor(out_sign, dtype=torch.float32)
-
-
-def batch_falls(cfg, actor, episodes: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """(commands (n, 3), fell (n,)) of one deterministic episode per environment."""
-    env = AdversaryEnv(cfg, num_envs=episodes, seed=seed)
-    commands = env.env.commands.copy()
-    fell, ended = np.zeros(episodes, bool), np.zeros(episodes, bool)
-    obs = env.get_observations()
-    for _ in range(env.max_episode_length):
-        with torch.inference_mode():
-            out = actor(obs["adversary"])
-        obs, _, dones, _ = env.step(out)
-        fell |= env.last_fell & ~ended
-        ended |= dones.numpy()
-        if ended.all():
-            break
-    return commands, fell
 
 
 def split(commands: np.ndarray, fell: np.ndarray) -> list[str]:
@@ -105,7 +88,8 @@ def main() -> None:
     log.append(f"(batch environment: {episodes} episodes, seed 4242, each row)")
     for label, net in (("the adversary, batch environment", actor), ("the same, mirrored left-right", mirrored),
                        ("a specialist trained on wz >= 0 only", specialist)):
-        commands, fell = batch_falls(cfg, net, episodes, seed=4242)
+        run = run_batch_episodes(cfg, net, num_envs=episodes, seed=4242)
+        commands, fell = run.commands, run.fell
         rows.append([label, *split(commands, fell)])
         data[label] = {"falls": int(fell.sum()), "episodes": episodes,
                        "wz<0": float(fell[commands[:, 2] < 0].mean()), "wz>0": float(fell[commands[:, 2] > 0].mean())}
