@@ -5,9 +5,12 @@ the bus (load %), against the theoretical figure for the same traffic (per tick 
 and a command of 8 bytes, two replies of 6; 135 / 115 bits with worst-case stuffing); the round trip
 of a read (the poll's first frame to the last reply); write(): the call to its last frame on a bus; the
 tick's start (read() called) to the last command frame, without a policy's compute; the emulator's
-physics rate against real time. The command-timing target (issue 9): all 12 commands out within 2 ms.
+physics rate against real time. Then, against a fresh emulator, the daemon itself (`locokit run`'s
+run_daemon, SCHED_FIFO where allowed) walking the run config's policy on the ekf at 0.4 m/s: the same
+figures with the estimator's and the policy's compute in the tick. The command-timing target (issue 9): all
+12 commands out within 2 ms of the tick.
 
-    .venv/bin/python bench/can_bus_load.py [--duration 30]
+    .venv/bin/python bench/can_bus_load.py [--duration 30] [--no-daemon]
 
 The buses are udp_multicast on this host (hop limit 0); the emulator runs MuJoCo at 1 kHz in Python.
 """
@@ -32,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 from bus.messages import JointCommand  # noqa: E402
 from bus.zenoh_transport import ZenohTransport  # noqa: E402
 from deploy.config import load_run_config  # noqa: E402
+from deploy.runner import run_daemon  # noqa: E402
 from deploy.stack import make_can_bridge  # noqa: E402
 from hw_bridge.motor_bus import frame_bits  # noqa: E402
 
@@ -63,14 +67,13 @@ def _pct(values: list[float]) -> str:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=30.0, help="seconds of 50 Hz ticks (default 30)")
+    p.add_argument("--no-daemon", action="store_true", help="skip the second part (the daemon walking the policy)")
     args = p.parse_args()
     folder = Path(tempfile.mkdtemp(prefix="can_bus_load_"))
     cfg_path = _config(folder)
     cfg = load_run_config(cfg_path)
     report_path = folder / "emu.json"
-    emu = subprocess.Popen([sys.executable, "-m", "deploy", "emulate-can", "--config", str(cfg_path), "--duration",
-                            str(args.duration + 30), "--report-json", str(report_path)], cwd=ROOT,
-                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    emu = _emulator(cfg_path, args.duration + 30, report_path)
     transport = ZenohTransport(cfg.bus.daemon)
     bridge, imu = make_can_bridge(cfg, transport)
     names = cfg.robot.joint_names
@@ -123,12 +126,47 @@ def main() -> int:
     print(f"read_round_trip: {_pct(bridge.exchange_s)}")
     print(f"write_to_last_frame: {_pct(bridge.send_latency_s)}")
     print(f"tick_start_to_last_command: {_pct(tick_to_last)} (read + write, no policy compute)")
+    _print_emulator(report_path)
+    if not args.no_daemon:
+        _daemon_walk(cfg_path, args.duration, folder / "emu_walk.json")
+    return 0
+
+
+def _emulator(cfg_path: Path, duration_s: float, report_path: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "deploy", "emulate-can", "--config", str(cfg_path), "--duration",
+                             str(duration_s), "--report-json", str(report_path)], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def _print_emulator(report_path: Path) -> None:
     if report_path.exists():
         r = json.loads(report_path.read_text())
         run_s = r["wall_time_s"] - (r["released_at_s"] or 0.0)
         print(f"emulator_physics: {r['steps'] / run_s:.0f} steps/s at 1 kHz nominal, {r['real_time_factor']:.4f} x "
               f"real time, {r['skipped_steps']} steps skipped")
-    return 0
+
+
+def _daemon_walk(cfg_path: Path, duration_s: float, report_path: Path) -> None:
+    """The daemon walking the policy at 0.4 m/s against a fresh emulator; its bridge's timing."""
+    cfg = load_run_config(cfg_path)
+    emu = _emulator(cfg_path, duration_s + 40, report_path)
+    try:
+        time.sleep(2.0)
+        summary = run_daemon(cfg, lockstep=False, duration_s=duration_s + 2.0, twist=(0.4, 0.0, 0.0))
+    finally:
+        emu.terminate()
+        emu.wait(timeout=30)
+    t = summary["timing"]
+    print(f"daemon walk: {summary['ticks']} ticks (stand ramp, then {duration_s:.0f} s of walking at 0.4 m/s, "
+          f"{cfg.daemon.estimator}), fell {summary['fell']}, SCHED_FIFO {summary['realtime_scheduling']}, "
+          f"tick compute p50 {t['compute_ms']['p50']:.3f} / p99 {t['compute_ms']['p99']:.3f} ms, missed deadlines "
+          f"{t['missed_deadlines']}")
+    for name, v in summary["bridge_timing_ms"].items():
+        print(f"daemon_{name}: p50 {v['p50']:.3f} p99 {v['p99']:.3f} max {v['max']:.3f} ms")
+    v = summary["bridge_timing_ms"]["tick_to_last_command"]
+    print(f"target: the 12 commands within 2 ms of the tick (p99): {v['p99']:.3f} ms -> "
+          f"{'met' if v['p99'] <= 2.0 else 'NOT met'}")
+    _print_emulator(report_path)
 
 
 if __name__ == "__main__":

@@ -18,6 +18,15 @@ def _percentiles(values: list[float]) -> dict[str, float]:
     return {"p50": float(np.percentile(arr, 50)), "p99": float(np.percentile(arr, 99)), "max": float(arr.max())}
 
 
+def bridge_timing(bridge: object) -> dict[str, dict[str, float]] | None:
+    """p50/p99/max in ms of a bridge's own timing samples (the CAN bridge's `timing_samples()`), or None for a
+    bridge that keeps none."""
+    samples = getattr(bridge, "timing_samples", None)
+    if samples is None:
+        return None
+    return {name: _percentiles([v * 1e3 for v in values]) for name, values in samples().items()}
+
+
 class RunStats:
     def __init__(self, period_s: float) -> None:
         self.period_s = period_s

@@ -15,6 +15,7 @@ from bus.errors import ConfigError
 from deploy.config import RunConfig
 from deploy.daemon import Daemon
 from deploy.mcap_log import McapRecorder
+from deploy.run_stats import bridge_timing
 from deploy.stack import build_stack
 
 log = logging.getLogger("locokit.run")
@@ -88,6 +89,7 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
         gc.collect()
         gc.freeze()
         summary = daemon.run(duration_s)
+        summary["bridge_timing_ms"] = bridge_timing(stack.bridge)
     finally:
         if recorder is not None:
             recorder.close()

@@ -43,6 +43,13 @@ SEND_LATENCY_SAMPLES = 4096
 LATE_REPLY_S = 0.1          # a reply this much later than a frame given up for lost counts as a duplicate
 
 
+def _keep(samples: list[float], value: float) -> None:
+    """Append a timing sample, keeping the newest SEND_LATENCY_SAMPLES or so."""
+    samples.append(value)
+    if len(samples) > SEND_LATENCY_SAMPLES:
+        del samples[: SEND_LATENCY_SAMPLES // 2]
+
+
 class CanBridge:
     """One robot on CAN. Joint arrays in messages are keyed by URDF joint names."""
 
@@ -91,8 +98,12 @@ class CanBridge:
         self._active = False
         self.latched = ""                      # the first fault, until reset_faults()
         self.faults_seen = 0
+        # timing samples (the newest SEND_LATENCY_SAMPLES or so), seconds on the bridge's clock
         self.send_latency_s: list[float] = []  # write(): from the call to the last frame sent
         self.exchange_s: list[float] = []      # read(): from the poll's first frame to the last reply
+        self.command_latency_s: list[float] = []  # the tick: from read() called to the last command frame sent
+        self._read_at: float | None = None
+        self._sent_at = 0.0                    # the clock after the newest send's last frame
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self) -> None:
@@ -169,6 +180,7 @@ class CanBridge:
 
     # -- I/O -------------------------------------------------------------------------------
     def read(self) -> SensorFrame:
+        self._read_at = self._clock()
         if not self._opened:
             raise BridgeError("can bridge: read() before open()")
         faults = self._exchange()
@@ -212,11 +224,17 @@ class CanBridge:
             fields = np.stack([q, np.zeros(n), np.zeros(n), np.full(n, self.damping_kd), np.zeros(n)])
         applied = self._send_command(*fields, q)
         self._command_tick = int(cmd.tick)
-        self.send_latency_s.append(self._clock() - t0)
-        if len(self.send_latency_s) > SEND_LATENCY_SAMPLES:
-            del self.send_latency_s[: SEND_LATENCY_SAMPLES // 2]
+        _keep(self.send_latency_s, self._sent_at - t0)
+        if self._read_at is not None:   # once per tick: read(), then this write()
+            _keep(self.command_latency_s, self._sent_at - self._read_at)
+            self._read_at = None
         return JointCommand(t=cmd.t, tick=cmd.tick, joint_names=self.joint_names, q_des=applied[0],
                             dq_des=applied[1], kp=applied[2], kd=applied[3], tau_ff=applied[4])
+
+    def timing_samples(self) -> dict[str, list[float]]:
+        """The newest timing samples, seconds (what `locokit run`'s summary reports as `bridge_timing_ms`)."""
+        return {"read_round_trip": list(self.exchange_s), "write_to_last_frame": list(self.send_latency_s),
+                "tick_to_last_command": list(self.command_latency_s)}
 
     def reset_faults(self) -> bool:
         """The operator's reset: clears the latched fault if every motor answered on the last read."""
@@ -240,7 +258,8 @@ class CanBridge:
     def _send(self, frames: dict[str, bytes]) -> float:
         for j in frames:
             self._outstanding[self._index(j)] += 1
-        return self.bus.send(frames)
+        self._sent_at = self.bus.send(frames)
+        return self._sent_at
 
     def _index(self, joint: str) -> int:
         return self.joint_names.index(joint)
@@ -292,14 +311,13 @@ class CanBridge:
         cfg = self.config
         self.bus.drain()
         self._take(self.bus.take_replies())
-        t_poll = self._send(self._frames) if self._frames else self._clock()
+        t_first = self._clock()
+        t_poll = self._send(self._frames) if self._frames else t_first
         deadline = t_poll + cfg.reply_timeout_s
         self.bus.receive(deadline, self.joint_names)
         replies = self.bus.take_replies()
         self._take(replies)
-        self.exchange_s.append(self._clock() - t_poll)
-        if len(self.exchange_s) > SEND_LATENCY_SAMPLES:
-            del self.exchange_s[: SEND_LATENCY_SAMPLES // 2]
+        _keep(self.exchange_s, self._clock() - t_first)
         faults = []
         now = self._clock()
         for i, j in enumerate(self.joint_names):

@@ -134,6 +134,7 @@ class CanEmulator:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._t0 = 0.0
+        self._wall_offset = 0.0
 
     # -- control from outside --------------------------------------------------------------
     def inject(self, fault: InjectedFault) -> None:
@@ -170,6 +171,7 @@ class CanEmulator:
         self.sim.open()
         self.sim.activate()
         self._t0 = self._clock()
+        self._wall_offset = time.time()    # the wall clock at this clock's start: frames' stamps -> this clock
         if self._release_at_start:
             self._release(0.0)
 
@@ -244,10 +246,17 @@ class CanEmulator:
     def _receive_until(self, wake: float) -> None:
         while True:
             got = self._poll_once()
-            remaining = wake - self._now()
+            now = self._now()
+            # A motor's reply leaves when its wire time is over, not at the loop's next physics step: real
+            # firmware answers within tens of microseconds, and a poll's round trip is what the bridge waits on.
+            if self._pending and self._pending[0][0] <= now:
+                self._send_due(now)
+            remaining = wake - now
             if remaining <= 0:
                 return
-            if not got:
+            if self._pending:
+                remaining = min(remaining, max(0.0, self._pending[0][0] - now))
+            if not got and remaining > 0:
                 if self._fds:
                     select.select(list(self._fds), [], [], remaining)
                 else:
@@ -290,7 +299,7 @@ class CanEmulator:
             return
         data = bytes(msg.data)
         self.report.frames_received[bus_name] += 1
-        arrive = max(now, self._bus_free[bus_name]) + frame_time_s(len(data), b.bitrate)
+        arrive = max(self._sent_at(msg, now), self._bus_free[bus_name]) + frame_time_s(len(data), b.bitrate)
         self._bus_free[bus_name] = arrive
         self.report.bus_busy_s[bus_name] += frame_time_s(len(data), b.bitrate)
         faults = {f.kind: f for f in self._active_faults(joint)}
@@ -322,6 +331,13 @@ class CanEmulator:
                 due += faults["delay"].param * 1e-3
             out = can.Message(arbitration_id=b.host_id, data=reply, is_extended_id=False)
             heapq.heappush(self._pending, (due, next(self._seq), bus_name, out))
+
+    def _sent_at(self, msg, now: float) -> float:
+        """When the frame went onto the bus, on this clock: its kernel (udp_multicast) or send (virtual) stamp on the
+        wall clock. The buses run in parallel, so the wire time starts there, not when this one thread gets to the
+        frame; a stamp that is not of the last 20 ms (another clock, no stamp) counts as now."""
+        sent = msg.timestamp - self._wall_offset
+        return sent if now - MAX_BEHIND_S <= sent <= now else now
 
     def _send_due(self, now: float) -> None:
         while self._pending and self._pending[0][0] <= now:

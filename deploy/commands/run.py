@@ -81,6 +81,12 @@ def format_summary(s: dict) -> str:
         period = t["period_error_ms"]["p99"]
         lines.append(f"  period error p99 {period if period is not None else 0.0:.3f} ms, "
                      f"compute p99 {t['compute_ms']['p99']:.3f} ms, missed deadlines {t['missed_deadlines']}")
+    bt = s.get("bridge_timing_ms")
+    if bt and bt["tick_to_last_command"]["p50"] is not None:
+        labels = {"read_round_trip": "poll to last reply", "write_to_last_frame": "write() to last frame",
+                  "tick_to_last_command": "tick to last command"}
+        lines.append("  CAN timing: " + ", ".join(f"{labels.get(name, name)} p50 {v['p50']:.2f} / p99 {v['p99']:.2f} ms"
+                                                 for name, v in bt.items() if v["p50"] is not None))
     lines.append("  events:")
     lines += [f"    {e['t']:7.2f} s  {e['kind']:<7} {e['rule']:<8} {e['detail']}" for e in s["events"]]
     if s.get("attack"):

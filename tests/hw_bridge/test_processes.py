@@ -33,6 +33,7 @@ def test_the_daemon_stands_the_emulated_robot_and_releases_its_motors_on_exit(tm
                              cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert run.returncode == 0, run.stderr
         assert "final mode stand" in run.stdout and "trip" not in run.stdout
+        assert re.search(r"CAN timing: .*tick to last command p50 [\d.]+ / p99 [\d.]+ ms", run.stdout), run.stdout
     finally:
         errs = stop(emu)
     r = json.loads(report.read_text())
