@@ -50,12 +50,14 @@ class _RobustifyFile:
     envelope_scale: float = 1.0
     init_std: float = 0.3        # the action noise finetuning starts with (an export keeps no std)
     learning_rate: float = 1.0e-4
+    schedule: str = "adaptive"   # "fixed": finetune at learning_rate; "adaptive": rsl_rl moves it by the KL
 
     def __post_init__(self) -> None:
         checks = {"max_iterations": self.max_iterations >= 1,
                   "critic_warmup_iterations": self.critic_warmup_iterations >= 0,
                   "adversary_fraction": 0 <= self.adversary_fraction <= 1, "envelope_scale": self.envelope_scale >= 0,
-                  "init_std": self.init_std > 0, "learning_rate": self.learning_rate > 0}
+                  "init_std": self.init_std > 0, "learning_rate": self.learning_rate > 0,
+                  "schedule": self.schedule in ("fixed", "adaptive")}
         if bad := [k for k, ok in checks.items() if not ok]:
             raise ValueError(f"out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
 
@@ -96,7 +98,8 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir, export_dir=rel / f.export_dir,
                               max_iterations=warmup + f.max_iterations, num_envs=overrides.get("num_envs"))
     train = dataclasses.replace(train, name=f.name,
-                                algorithm=dataclasses.replace(train.algorithm, learning_rate=f.learning_rate))
+                                algorithm=dataclasses.replace(train.algorithm, learning_rate=f.learning_rate,
+                                                              schedule=f.schedule))
     policy = (rel / f.policy).resolve()
     load_contract(policy, train.robot.joint_names, train.task.decimation * train.robot.model.physics_dt_s)
     adversary = load_adversary_contract((rel / f.adversary).resolve())
@@ -220,7 +223,8 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
     text += (f"\nRobustified from `{cfg.policy_contract.name}` in `{cfg.policy_contract.parent.name}` against "
              f"`{cfg.adversary.path.parent.name}/{cfg.adversary.path.name}`: {cfg.file.adversary_fraction:.0%} of the "
              f"environments attacked (envelope × {cfg.file.envelope_scale:g}), {cfg.warmup} critic warm-up "
-             f"iterations then {cfg.file.max_iterations} of finetuning at learning rate {cfg.file.learning_rate:g}, "
+             f"iterations then {cfg.file.max_iterations} of finetuning at learning rate {cfg.file.learning_rate:g} "
+             f"({cfg.file.schedule} schedule), "
              f"initial action std {cfg.file.init_std:g}.\n")
     card.write_text(text)
     return written

@@ -132,10 +132,8 @@ def test_the_exported_adversary_reloads_and_reproduces_the_checkpoint(tiny_run, 
     np.testing.assert_allclose(source.network.forward_batch(obs), expected, atol=1e-6)
 
 
-def test_robustify_starts_from_the_exported_policy_and_attacks_only_its_share(tmp_path):
-    from deploy.training.robustify import RobustifyEnv, load_robustify_config, warm_start_from_export
-    from deploy.training.trainer import make_runner
-
+def _robustify_file(tmp_path: Path, extra: str) -> Path:
+    """A robustify config for the A1 policy against a random adversary, with `extra` lines."""
     adversary = export_random_adversary(tmp_path / "adv", rng=np.random.default_rng(3))
     cfg_file = tmp_path / "robust.toml"
     root = Path("configs").resolve()
@@ -147,9 +145,25 @@ seed = 3
 run_dir = "{tmp_path}/run"
 export_dir = "{tmp_path}/export"
 max_iterations = 1
-adversary_fraction = 0.25
-''')
-    cfg = load_robustify_config(cfg_file, num_envs=16)
+''' + extra)
+    return cfg_file
+
+
+def test_robustify_finetunes_at_its_own_learning_rate_and_schedule(tmp_path):
+    from deploy.training.robustify import load_robustify_config
+
+    cfg = load_robustify_config(_robustify_file(tmp_path, 'learning_rate = 2.0e-5\nschedule = "fixed"\n'))
+    assert cfg.train.algorithm.learning_rate == 2.0e-5 and cfg.train.algorithm.schedule == "fixed"
+    _robustify_file(tmp_path, 'schedule = "cosine"\n')
+    with pytest.raises(ConfigError, match="schedule"):
+        load_robustify_config(tmp_path / "robust.toml")
+
+
+def test_robustify_starts_from_the_exported_policy_and_attacks_only_its_share(tmp_path):
+    from deploy.training.robustify import RobustifyEnv, load_robustify_config, warm_start_from_export
+    from deploy.training.trainer import make_runner
+
+    cfg = load_robustify_config(_robustify_file(tmp_path, "adversary_fraction = 0.25\n"), num_envs=16)
     env = RobustifyEnv(cfg)
     runner, _ = make_runner(cfg.train, env)
     warm_start_from_export(cfg)(runner)
