@@ -44,6 +44,7 @@ PHYSICS_DT_S = 0.001
 MAX_BEHIND_S = 0.02          # physics further behind the wall clock than this skips ahead instead of bursting
 SETPOINT_REFRESH_S = 0.005   # firmware timeouts are looked at this often even without frames
 POLL_SLEEP_S = 100e-6
+STAMP_WINDOW_S = 0.02        # a frame's send stamp older than this (or in the future) is not taken for its send time
 
 
 @dataclass
@@ -335,9 +336,9 @@ class CanEmulator:
     def _sent_at(self, msg, now: float) -> float:
         """When the frame went onto the bus, on this clock: its kernel (udp_multicast) or send (virtual) stamp on the
         wall clock. The buses run in parallel, so the wire time starts there, not when this one thread gets to the
-        frame; a stamp that is not of the last 20 ms (another clock, no stamp) counts as now."""
+        frame; a stamp outside the last STAMP_WINDOW_S (another clock, no stamp) counts as now."""
         sent = msg.timestamp - self._wall_offset
-        return sent if now - MAX_BEHIND_S <= sent <= now else now
+        return sent if now - STAMP_WINDOW_S <= sent <= now else now
 
     def _send_due(self, now: float) -> None:
         while self._pending and self._pending[0][0] <= now:
