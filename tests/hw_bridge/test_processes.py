@@ -12,9 +12,13 @@ import pytest
 from tests.deploy.processes import ROOT, free_port, locokit, stop
 
 
-def write_hw_config(tmp_path, name: str = "a1_hw.toml"):
-    """configs/<name> with absolute paths, a free Zenoh port and free UDP ports for the four buses."""
+def write_hw_config(tmp_path, name: str = "a1_hw.toml", imu_stale_s: float | None = None):
+    """configs/<name> with absolute paths, a free Zenoh port and free UDP ports for the four buses; `imu_stale_s`
+    replaces [can.imu] stale_timeout_s."""
     text = (ROOT / "configs" / name).read_text()
+    if imu_stale_s is not None:
+        text, n = re.subn(r"stale_timeout_s = [\d.]+", f"stale_timeout_s = {imu_stale_s}", text)
+        assert n == 1
     text = text.replace('robot = "robots/', f'robot = "{ROOT / "configs" / "robots"}/')
     text = text.replace('policy = "policies/', f'policy = "{ROOT / "configs" / "policies"}/')
     text = text.replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{free_port()}")
@@ -25,7 +29,9 @@ def write_hw_config(tmp_path, name: str = "a1_hw.toml"):
 
 
 def test_the_daemon_stands_the_emulated_robot_and_releases_its_motors_on_exit(tmp_path):
-    cfg = write_hw_config(tmp_path)
+    # Once in a full suite here both processes stalled ~0.2 s at once (an IMU reading 186 ms old tripped the stand):
+    # the 50 ms staleness rule is tested on its own (test_imu_bus.py), so this run allows a shared host's stall.
+    cfg = write_hw_config(tmp_path, imu_stale_s=0.25)
     report = tmp_path / "emu.json"
     emu = locokit("emulate-can", "--config", str(cfg), "--duration", "30", "--report-json", str(report))
     try:
