@@ -52,10 +52,14 @@ def mirror_maps(cfg) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     return torch.tensor(perm), torch.tensor(sign, dtype=torch.float32), torch.tensor(out_sign, dtype=torch.float32)
 
 
-def split(commands: np.ndarray, fell: np.ndarray) -> list[str]:
+def by_turn(commands: np.ndarray, fell: np.ndarray) -> tuple[float, float]:
+    """The share that fell among the robots turning clockwise (wz < 0) and counter-clockwise (wz > 0)."""
     turn = commands[:, 2]
-    return [f"{fell.mean():.1%} ({fell.sum()} / {len(fell)})", f"{fell[turn < 0].mean():.1%}",
-            f"{fell[turn > 0].mean():.1%}"]
+    return float(fell[turn < 0].mean()), float(fell[turn > 0].mean())
+
+
+def split(commands: np.ndarray, fell: np.ndarray) -> list[str]:
+    return [f"{fell.mean():.1%} ({fell.sum()} / {len(fell)})", *(f"{x:.1%}" for x in by_turn(commands, fell))]
 
 
 def main() -> None:
@@ -91,8 +95,8 @@ def main() -> None:
         run = run_batch_episodes(cfg, net, num_envs=episodes, seed=4242)
         commands, fell = run.commands, run.fell
         rows.append([label, *split(commands, fell)])
-        data[label] = {"falls": int(fell.sum()), "episodes": episodes,
-                       "wz<0": float(fell[commands[:, 2] < 0].mean()), "wz>0": float(fell[commands[:, 2] > 0].mean())}
+        clockwise, counter = by_turn(commands, fell)
+        data[label] = {"falls": int(fell.sum()), "episodes": episodes, "wz<0": clockwise, "wz>0": counter}
     write(f"asymmetry_{args.robot}", f"Where the learned adversary fails, by turning direction ({args.robot})",
           ["attack", "falls", "falls, wz < 0", "falls, wz > 0"], rows, log=log, data=data, quick=args.quick,
           notes=f"The adversary: `{adversary}`. Commands drawn from the campaign's ranges; wz is the commanded "
