@@ -240,9 +240,7 @@ class CanEmulator:
             wake = next_pub
             if not self._held:
                 wake = min(wake, self._sim_origin + self.sim.time + dt)
-            if self._pending:
-                wake = min(wake, self._pending[0][0])
-            self._receive_until(wake)
+            self._receive_until(wake)   # sends each reply as it falls due
 
     def _receive_until(self, wake: float) -> None:
         while True:
