@@ -1,9 +1,10 @@
 """The legged_gym flat-ground task over `mujoco.batch.Batch`: the daemon's physics, many robots at once.
 
-Same model as the daemon (`build_model(spec)`, plus one floor contact sensor per colliding geom, which does not
-change the dynamics) and the same PD law (`pd_torque`, written to the motor actuators every physics step, as
-`MujocoBridge.step` does). `Batch.step(nstep=4)` cannot run Python between substeps, so each policy step is
-four one-substep calls with the PD vectorised over all environments in numpy.
+Same physics as the daemon (`build_model(spec, training=True)`: a floor contact sensor per colliding geom, and
+without the IMU's sensors and the geoms that cannot collide, none of which changes the dynamics) and the same
+PD law (`pd_torque`, written to the motor actuators every physics step, as `MujocoBridge.step` does).
+`Batch.step(nstep=4)` cannot run Python between substeps, so each policy step is four one-substep calls with
+the PD vectorised over all environments in numpy.
 
 Arrays in and out are numpy: observations float32 (num_envs, 48), rewards float64 (num_envs,), dones bool.
 Joints are in the policy's order (`joint_names`), mapped by name to the model's addresses.
@@ -114,11 +115,12 @@ class TaskConfig:
 
 
 def build_training_model(spec: ModelSpec) -> tuple[BuiltModel, dict[int, int]]:
-    """The daemon's model with a floor contact sensor on every colliding robot geom (physics unchanged).
+    """The daemon's physics with a floor contact sensor on every colliding robot geom, less what only the daemon
+    reads (the IMU's sensors, the geoms that cannot collide): it steps bit-identically.
 
     Returns the built model and geom id -> sensordata address of that geom's (found, fx, fy, fz).
     """
-    built = build_model(spec, floor_contact_sensors=True)
+    built = build_model(spec, training=True)
     return built, built.contact_sensor_adr
 
 

@@ -109,10 +109,10 @@ class BuiltModel:
     # (adr, dim) in data.sensordata of "imu_quat": site orientation in the world frame, (w, x, y, z);
     # "imu_gyro": angular velocity in the site frame, rad/s; "imu_accel": specific force in the site frame,
     # m/s^2, (0, 0, +9.81) at rest when level. The site frame is imu_link's frame (ANYmal C's imu_link is
-    # yawed 90 deg from its base), or the base frame when imu_link is None.
+    # yawed 90 deg from its base), or the base frame when imu_link is None. Empty in a training model.
     sensor_adr: dict[str, tuple[int, int]]
     mass_kg: float  # total robot mass, kg
-    # With build_model(..., floor_contact_sensors=True): geom id -> sensordata address of that colliding geom's
+    # With build_model(..., training=True): geom id -> sensordata address of that colliding geom's
     # floor contact sensor (found, net force xyz). Batched simulations cannot read the contact array.
     contact_sensor_adr: dict[int, int] = field(default_factory=dict)
 
@@ -137,11 +137,13 @@ def urdf_path(package: str, file: str) -> pathlib.Path:
                           f"its URDFs: {urdfs}; available robot packages: {available}")
 
 
-def build_model(spec: ModelSpec, *, floor_contact_sensors: bool = False) -> BuiltModel:
+def build_model(spec: ModelSpec, *, training: bool = False) -> BuiltModel:
     """Compile the robot of ``spec`` standing over a floor plane, with IMU sensors and torque motors.
 
-    ``floor_contact_sensors`` adds one contact sensor per colliding geom (the training environment reads
-    contacts through them); sensors do not change the physics, so both models step identically.
+    ``training`` builds the batched training environment's model: one floor contact sensor per colliding
+    geom (it reads contacts through them), and neither the IMU's sensors nor the geoms that cannot collide,
+    which only the daemon and a viewer read and which cost 5-7 % of its step. None of them takes part in the
+    dynamics, so both models step bit-identically (tests/sim_bridge/test_batch_env.py checks it).
     """
     path = urdf_path(spec.urdf_package, spec.urdf_file)
     xml, effort_nm = _prepare_urdf(path)
@@ -167,12 +169,15 @@ def build_model(spec: ModelSpec, *, floor_contact_sensors: bool = False) -> Buil
     if not base_geoms:
         raise ModelBuildError(f"{path} base_contact_links {list(spec.base_contact_links)}: none of their geoms "
                               f"can touch the floor with collision_links {list(spec.collision_links)}")
+    if training:
+        for geom in [g for g in mjspec.geoms if not g.contype]:
+            mjspec.delete(geom)
     base = mjspec.body(spec.base_link)
     base.add_freejoint(name=_FREE_JOINT)
     base.pos = [0.0, 0.0, spec.spawn_height_m]  # becomes qpos0, so mj_resetData spawns there
     _add_floor(mjspec, spec.floor_friction)
-    _add_imu(mjspec, spec.imu_link or spec.base_link)
-    if floor_contact_sensors:
+    _add_imu(mjspec, spec.imu_link or spec.base_link, sensors=not training)
+    if training:
         _add_floor_contact_sensors(mjspec)
     hinges = [j.name for j in mjspec.joints if j.type == mujoco.mjtJoint.mjJNT_HINGE]
     if missing := [j for j in hinges if effort_nm.get(j, 0.0) <= 0.0]:
@@ -275,9 +280,9 @@ def _add_floor(mjspec: mujoco.MjSpec, friction: float) -> None:
     floor.friction = [friction, 0.005, 0.0001]
 
 
-def _add_imu(mjspec: mujoco.MjSpec, link: str) -> None:
+def _add_imu(mjspec: mujoco.MjSpec, link: str, *, sensors: bool) -> None:
     mjspec.body(link).add_site(name=_IMU_SITE)
-    for name, kind in _IMU_SENSORS.items():
+    for name, kind in _IMU_SENSORS.items() if sensors else ():
         mjspec.add_sensor(name=name, type=kind, objtype=mujoco.mjtObj.mjOBJ_SITE, objname=_IMU_SITE)
 
 
@@ -300,7 +305,8 @@ def _resolve(model: mujoco.MjModel, spec: ModelSpec, hinges: list[str], effort_n
     jids = [model.joint(j).id for j in names]
     limited = model.jnt_limited[jids].astype(bool)[:, None]
     base_id = model.body(spec.base_link).id
-    sensors = {n: (int(model.sensor(n).adr[0]), int(model.sensor(n).dim[0])) for n in _IMU_SENSORS}
+    sensors = {model.sensor(i).name: (int(model.sensor_adr[i]), int(model.sensor_dim[i]))
+               for i in range(model.nsensor) if model.sensor(i).name in _IMU_SENSORS}
     contacts = {int(model.sensor_objid[i]): int(model.sensor_adr[i]) for i in range(model.nsensor)
                 if model.sensor_type[i] == mujoco.mjtSensor.mjSENS_CONTACT}
     return BuiltModel(

@@ -33,15 +33,30 @@ def random_actions(env: BatchEnv, steps: int, seed: int = 1) -> list[np.ndarray]
     return [rng.uniform(-0.5, 0.5, (env.num_envs, 12)) for _ in range(steps)]
 
 
-def test_training_model_is_the_daemons_model_plus_contact_sensors() -> None:
-    daemon, (train, contact_adr) = build_model(A1_SPEC).model, build_training_model(A1_SPEC)
-    m = train.model
-    assert (m.nq, m.nv, m.nu, m.ngeom, m.nbody) == (daemon.nq, daemon.nv, daemon.nu, daemon.ngeom, daemon.nbody)
-    same = ("body_mass", "geom_friction", "geom_contype", "geom_conaffinity", "dof_armature", "actuator_ctrlrange")
-    for name in same:
-        np.testing.assert_array_equal(getattr(m, name), getattr(daemon, name), err_msg=name)
-    assert (m.opt.cone, m.opt.impratio, m.opt.timestep) == (daemon.opt.cone, daemon.opt.impratio, daemon.opt.timestep)
-    assert len(contact_adr) == int(np.count_nonzero(daemon.geom_contype))
+def test_training_model_steps_bit_identically_to_the_daemons_model() -> None:
+    daemon, (built, contact_adr) = build_model(A1_SPEC).model, build_training_model(A1_SPEC)
+    train = built.model
+    assert (train.nq, train.nv, train.nu, train.nbody) == (daemon.nq, daemon.nv, daemon.nu, daemon.nbody)
+    assert train.ngeom < daemon.ngeom  # the geoms that cannot collide are gone
+    assert len(contact_adr) == int(np.count_nonzero(daemon.geom_contype)) and built.sensor_adr == {}
+    # from the spawn drop through contacts, PD on random targets and a base push: the same state to the bit
+    rng = np.random.default_rng(4)
+    datas = [mujoco.MjData(m) for m in (daemon, train)]
+    adr = np.array([daemon.joint(j).qposadr[0] for j in A1])
+    dof = np.array([daemon.joint(j).dofadr[0] for j in A1])
+    act = np.array([daemon.actuator(j).id for j in A1])
+    target = np.array([A1_DEFAULTS[j] for j in A1])
+    for step in range(400):
+        if step % 20 == 0:
+            target = np.array([A1_DEFAULTS[j] for j in A1]) + rng.uniform(-0.3, 0.3, 12)
+        push = rng.uniform(-20, 20, 3) if 200 <= step < 220 else np.zeros(3)
+        for m, d in zip((daemon, train), datas, strict=True):
+            d.ctrl[act] = np.clip(20.0 * (target - d.qpos[adr]) - 0.5 * d.qvel[dof], -33.5, 33.5)
+            d.xfrc_applied[built.base_body_id, :3] = push
+            mujoco.mj_step(m, d)
+        np.testing.assert_array_equal(datas[1].qpos, datas[0].qpos, err_msg=f"step {step}")
+        np.testing.assert_array_equal(datas[1].qvel, datas[0].qvel, err_msg=f"step {step}")
+    assert datas[0].ncon >= 2  # it was standing on the floor, not falling through it
 
 
 def test_observations_have_legged_gym_shape_and_are_finite() -> None:
