@@ -191,6 +191,11 @@ class BatchEnv:
         self._push_steps = math.ceil(task.push_interval_s / self.dt)
         self.rng = np.random.default_rng(seed)
         self.batch = Batch(m, n, nthread=nthread)
+        # Only the last substep's contact sensors are read: the others skip the sensor stage, 3 % of a step. A
+        # sensor never feeds back into the dynamics, so the physics is the same to the bit.
+        self._disableflags = self.batch.expand("opt.disableflags")
+        self._sensor_flags = (int(m.opt.disableflags) | int(mujoco.mjtDisableBit.mjDSBL_SENSOR),
+                              int(m.opt.disableflags))
         self._randomise_model()
         self.qpos, self.qvel, self.ctrl = (self.batch.bind(f) for f in ("qpos", "qvel", "ctrl"))
         self.xfrc, self.sensordata = self.batch.bind("xfrc_applied"), self.batch.bind("sensordata")
@@ -301,10 +306,11 @@ class BatchEnv:
         self.actions = np.clip(np.asarray(actions, dtype=np.float64), -t.clip_actions, t.clip_actions)
         self._apply_pushes()
         q_des = self.default_dof_pos + t.action_scale * self.actions
-        for _ in range(t.decimation):
+        for i in range(t.decimation):
             self.torques = pd_torque(self.qpos[:, self._qadr], self.qvel[:, self._dadr], q_des, 0.0, t.kp, t.kd, 0.0,
                                      self._effort)
             self.ctrl[:, self._act] = self.torques
+            self._disableflags[:] = self._sensor_flags[i == t.decimation - 1]
             self.batch.step()
         self._raise_on_error()
         self.episode_length += 1

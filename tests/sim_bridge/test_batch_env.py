@@ -153,3 +153,21 @@ def test_same_seed_gives_identical_rollouts() -> None:
         runs.append(out)
     for a, b in zip(*runs, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_skipping_the_sensors_on_all_but_the_last_substep_changes_nothing() -> None:
+    task = TaskConfig(num_envs=8, push_force_interval_s=0.1)
+    every = make(task, seed=6)
+    every._sensor_flags = (every._sensor_flags[1],) * 2  # the sensor stage on every substep
+    skipping = make(task, seed=6)
+    assert skipping._sensor_flags[0] != skipping._sensor_flags[1]
+    contacts = 0
+    for env in (every, skipping):
+        env.reset()
+    for action in random_actions(every, 60, seed=2):  # 1.2 s: the spawn drop, steps and pushes
+        outs = [env.step(action) for env in (every, skipping)]
+        for a, b in zip(outs[0][:3], outs[1][:3], strict=True):  # obs, rewards, dones
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(skipping.sensordata, every.sensordata)
+        contacts += int(np.count_nonzero(every.sensordata[:, every._feet_adr]))
+    assert contacts > 0  # the feet touched the floor, so the compared readings were not all zero
