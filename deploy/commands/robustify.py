@@ -22,6 +22,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", type=Path, help="the exported policy's contract to start from (default: the config's)")
     p.add_argument("--checkpoint", type=Path, help="the policy's rsl_rl checkpoint: warm-starts the critic too")
     p.add_argument("--fraction", type=float, help="share of environments under attack (default: the config's)")
+    p.add_argument("--anchor-coef", type=float,
+                   help="hold the actor near its start on the unattacked environments, 0 = off (default: the config's)")
     p.add_argument("--max-iterations", type=int, help="finetuning iterations after the critic's warm-up")
     p.add_argument("--num-envs", type=int, help="environments (default: the training config's [task] num_envs)")
     p.add_argument("--seed", type=int, help="seed (default: the config's)")
@@ -35,7 +37,8 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     cfg = load_robustify_config(args.config, adversary=args.adversary, policy=args.policy, checkpoint=args.checkpoint,
-                                adversary_fraction=args.fraction, max_iterations=args.max_iterations, seed=args.seed,
+                                adversary_fraction=args.fraction, anchor_coef=args.anchor_coef,
+                                max_iterations=args.max_iterations, seed=args.seed,
                                 num_envs=args.num_envs, run_dir=args.run_dir, export_dir=args.export_dir)
     from deploy.training.robustify import export_robust, robustify
 

@@ -28,6 +28,7 @@ from attacker.adversary_contract import AdversaryContract, load_adversary_contra
 from bus.errors import ConfigError, ContractError
 from bus.records import build
 from deploy.contract import load_contract
+from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
 from deploy.training.config import TrainConfig, load_train_config
 from deploy.training.vec_env import RslVecEnv
@@ -51,13 +52,15 @@ class _RobustifyFile:
     init_std: float = 0.3        # the action noise finetuning starts with (an export keeps no std)
     learning_rate: float = 1.0e-4
     schedule: str = "adaptive"   # "fixed": finetune at learning_rate; "adaptive": rsl_rl moves it by the KL
+    anchor_coef: float = 0.0     # > 0: hold the actor near its start on the unattacked envs (deploy/training/anchor)
 
     def __post_init__(self) -> None:
         checks = {"max_iterations": self.max_iterations >= 1,
                   "critic_warmup_iterations": self.critic_warmup_iterations >= 0,
                   "adversary_fraction": 0 <= self.adversary_fraction <= 1, "envelope_scale": self.envelope_scale >= 0,
                   "init_std": self.init_std > 0, "learning_rate": self.learning_rate > 0,
-                  "schedule": self.schedule in ("fixed", "adaptive")}
+                  "schedule": self.schedule in ("fixed", "adaptive"),
+                  "anchor_coef": self.anchor_coef >= 0 and (self.anchor_coef == 0 or self.adversary_fraction < 1)}
         if bad := [k for k, ok in checks.items() if not ok]:
             raise ValueError(f"out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
 
@@ -77,8 +80,8 @@ class RobustifyConfig:
 
 
 def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig:
-    """`overrides`: adversary, policy, checkpoint (paths), adversary_fraction, max_iterations, seed, run_dir,
-    export_dir, num_envs."""
+    """`overrides`: adversary, policy, checkpoint (paths), adversary_fraction, anchor_coef, max_iterations, seed,
+    run_dir, export_dir, num_envs."""
     path = Path(path).resolve()
     try:
         raw = tomllib.loads(path.read_text())
@@ -89,7 +92,7 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     for key in ("adversary", "policy", "checkpoint", "run_dir", "export_dir"):
         if overrides.get(key) is not None:
             raw[key] = str(Path(overrides[key]).resolve())
-    for key in ("adversary_fraction", "max_iterations", "seed"):
+    for key in ("adversary_fraction", "anchor_coef", "max_iterations", "seed"):
         if overrides.get(key) is not None:
             raw[key] = overrides[key]
     f: _RobustifyFile = build(_RobustifyFile, raw, str(path))
@@ -201,7 +204,14 @@ def robustify(cfg: RobustifyConfig, *, progress: bool = True):
     from deploy.training.trainer import train
 
     env = RobustifyEnv(cfg)
-    return train(cfg.train, progress=progress, env=env, warm_start=warm_start_from_export(cfg),
+    load = warm_start_from_export(cfg)
+
+    def warm_start(runner: OnPolicyRunner) -> None:
+        load(runner)
+        if cfg.file.anchor_coef > 0:  # anchored to the policy as loaded
+            install_anchor(runner.alg, torch.from_numpy(~env.attack.attacked), cfg.file.anchor_coef)
+
+    return train(cfg.train, progress=progress, env=env, warm_start=warm_start,
                  actor_frozen_until=cfg.warmup,
                  infos={"robustify": {"adversary": str(cfg.adversary.path), "policy": str(cfg.policy_contract),
                                       "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}})
@@ -225,6 +235,8 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
              f"environments attacked (envelope × {cfg.file.envelope_scale:g}), {cfg.warmup} critic warm-up "
              f"iterations then {cfg.file.max_iterations} of finetuning at learning rate {cfg.file.learning_rate:g} "
              f"({cfg.file.schedule} schedule), "
-             f"initial action std {cfg.file.init_std:g}.\n")
+             f"initial action std {cfg.file.init_std:g}"
+             + (f", anchored to the start policy on the unattacked environments (coef {cfg.file.anchor_coef:g})"
+                if cfg.file.anchor_coef > 0 else "") + ".\n")
     card.write_text(text)
     return written

@@ -3,6 +3,7 @@ reloading and reproducing, and robustification's warm start and attacked share."
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import warnings
@@ -157,6 +158,10 @@ def test_robustify_finetunes_at_its_own_learning_rate_and_schedule(tmp_path):
     _robustify_file(tmp_path, 'schedule = "cosine"\n')
     with pytest.raises(ConfigError, match="schedule"):
         load_robustify_config(tmp_path / "robust.toml")
+    for bad in ("anchor_coef = -1.0\n", "anchor_coef = 0.1\nadversary_fraction = 1.0\n"):  # nothing to anchor on
+        _robustify_file(tmp_path, bad)
+        with pytest.raises(ConfigError, match="anchor_coef"):
+            load_robustify_config(tmp_path / "robust.toml")
 
 
 def test_robustify_starts_from_the_exported_policy_and_attacks_only_its_share(tmp_path):
@@ -178,3 +183,92 @@ def test_robustify_starts_from_the_exported_policy_and_attacks_only_its_share(tm
         env.step(torch.zeros(16, 12))
     pushed = np.any(env.env.attack_base_force != 0, axis=1)
     assert pushed[:4].any() and not pushed[4:].any()
+
+
+def _anchored_update(tmp_path: Path, coef: float) -> tuple[float, float, dict]:
+    """One PPO update at a high, fixed learning rate from the A1 policy; returns the anchor loss against the start
+    policy on the rollout's unattacked observations before and after it, and the update's losses."""
+    from deploy.training.anchor import anchor_loss, install_anchor
+    from deploy.training.robustify import RobustifyEnv, load_robustify_config, warm_start_from_export
+    from deploy.training.trainer import make_runner
+
+    torch.manual_seed(0)
+    extra = f'adversary_fraction = 0.25\nanchor_coef = {coef}\nlearning_rate = 1.0e-2\nschedule = "fixed"\n'
+    cfg = load_robustify_config(_robustify_file(tmp_path, extra), num_envs=16)
+    assert cfg.file.anchor_coef == coef
+    env = RobustifyEnv(cfg)
+    runner, _ = make_runner(cfg.train, env)
+    warm_start_from_export(cfg)(runner)
+    alg = runner.alg
+    start = copy.deepcopy(alg.actor)
+    if coef > 0:
+        install_anchor(alg, torch.from_numpy(~env.attack.attacked), coef)
+    alg.train_mode()
+    obs = env.get_observations()
+    with torch.inference_mode():
+        for _ in range(cfg.train.runner.num_steps_per_env):
+            actions = alg.act(obs)
+            obs, rewards, dones, extras = env.step(actions)
+            alg.process_env_step(obs, rewards, dones, extras)
+        alg.compute_returns(obs)
+    unattacked = alg.storage.observations[:, 4:].flatten(0, 1).clone()
+    with torch.no_grad():
+        before = float(anchor_loss(alg.actor, start, unattacked))
+    losses = alg.update()
+    with torch.no_grad():
+        return before, float(anchor_loss(alg.actor, start, unattacked)), losses
+
+
+def test_the_anchor_holds_the_unattacked_actions_near_the_start_policy(tmp_path):
+    before, free, _ = _anchored_update(tmp_path / "free", 0.0)
+    assert before == 0.0 and free > 0.0
+    before, anchored, losses = _anchored_update(tmp_path / "anchored", 10.0)
+    assert before == 0.0
+    assert anchored < 0.5 * free, (anchored, free)
+    assert losses["anchor"] > 0.0  # reported per update, as the trainer logs loss_<name>
+
+
+def test_the_anchor_gradient_is_that_of_its_loss_on_unattacked_samples_and_skips_a_frozen_actor():
+    from tensordict import TensorDict
+
+    from deploy.training.anchor import anchor_loss, install_anchor
+
+    class Actor(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.lin = torch.nn.Linear(5, 3)
+
+        def forward(self, obs: TensorDict) -> torch.Tensor:
+            return self.lin(obs["policy"])
+
+    class Storage:
+        observations = TensorDict({"policy": torch.randn(6, 3, 5)}, batch_size=[6, 3])  # (steps, envs)
+
+    class Alg:  # what the anchor touches on rsl_rl's PPO
+        num_mini_batches = 2
+        actor = Actor()
+        storage = Storage()
+
+        def update(self) -> dict[str, float]:
+            return {}
+
+    alg = Alg()
+    alg.optimizer = torch.optim.SGD(alg.actor.parameters(), lr=0.1)
+    install_anchor(alg, torch.tensor([False, True, True]), 2.0)
+    start = copy.deepcopy(alg.actor)
+    with torch.no_grad():
+        alg.actor.lin.weight.add_(0.1)
+    torch.manual_seed(7)
+    alg.optimizer.zero_grad()
+    got = alg.actor.lin.weight.grad.clone()
+    # the same draw by hand: 12 unattacked samples (envs 1 and 2), a mini-batch of 12 / 2
+    torch.manual_seed(7)
+    draw = Storage.observations[:, 1:].flatten(0, 1)[torch.randint(12, (6,))]
+    alg.actor.zero_grad()
+    (2.0 * anchor_loss(alg.actor, start, draw)).backward()
+    torch.testing.assert_close(got, alg.actor.lin.weight.grad)
+    assert got.abs().sum() > 0
+    for p in alg.actor.parameters():  # the critic's warm-up freezes the actor: no anchor then
+        p.requires_grad_(False)
+    alg.optimizer.zero_grad()
+    assert alg.actor.lin.weight.grad is None
