@@ -4,7 +4,8 @@ The paper's patch step: the policy's own task, rewards and PPO (its training con
 actor (normaliser, MLP) from the exported TorchScript file, the critic from the training checkpoint when one
 is given, else fitted first for `critic_warmup_iterations` with the actor frozen (an exported policy carries
 no critic) — with `adversary_fraction` of the environments (default 5 %) attacked by the adversary through
-the envelope, as the daemon would apply it, and the rest under the task's usual randomisation and pushes.
+the envelope, as the daemon would apply it, and the rest under the task's usual randomisation and pushes,
+their actions held near the start policy's by `anchor_coef` (deploy/training/anchor.py) when it is > 0.
 The result is exported with its contract, like a trained policy, and its card says how it was made.
 """
 
