@@ -5,29 +5,35 @@ from __future__ import annotations
 
 import pytest
 
-from bus.messages import Event, OperatorRequest, Status
+from bus.messages import AttackFrame, Event, OperatorRequest, Status
 from tests.deploy.processes import ROOT, Probe, locokit, stop, wait_for, write_config
 
-ADVERSARY = ROOT / "configs" / "adversaries" / "a1_base_force" / "adversary.pt"
+# ANYmal C, the paper's robot: its adversary switches the push's direction as the robot turns. The A1's holds one
+# saturated diagonal push, which a robot that has turned into it sometimes walks against for good (about 1 in 15
+# live runs of 73 s here, though it fells it in 20 of 20 lockstep runs at this twist).
+ADVERSARY = ROOT / "configs" / "adversaries" / "anymal_c_base_force" / "adversary.pt"
 STOPS = ("fall_predict", "tilt", "ang_rate")
 
 
 @pytest.mark.parametrize("watchdog", ["off", "on"])
 def test_the_learned_adversary_over_the_bus_fells_the_robot_or_trips_the_watchdog(tmp_path, watchdog):
-    cfg = write_config(tmp_path)
-    # The A1 adversary fells the robot in 51 % of 10 s campaign episodes: 70 s of attack leave a miss about 1 %.
-    sim = locokit("sim", "--config", str(cfg), "--duration", "130")
-    daemon = locokit("run", "--config", str(cfg), "--duration", "120", "--twist", "0.3,0,0", "--watchdog", watchdog,
+    cfg = write_config(tmp_path, "anymal_c_sim.toml")
+    # It fells the robot in 76 % of 10 s campaign episodes, live in 26 of 26 runs within 13 s: 75 s leave a margin.
+    # The attacker starts first, so that its start-up (torch) is over before the robot is attacked: on two cores a
+    # start-up beside a walking robot can delay the sim's frames past the watchdog's stale_sensors limit.
+    attacker = locokit("attack", "--config", str(cfg), "--source", str(ADVERSARY), "--duration", "110")
+    sim = locokit("sim", "--config", str(cfg), "--duration", "150")
+    daemon = locokit("run", "--config", str(cfg), "--duration", "140", "--twist", "0.3,0,0", "--watchdog", watchdog,
                      "--quiet")
     probe = Probe(cfg)
-    attacker = None
     try:
         status, events = probe.watch("status", Status), probe.watch("events", Event)
-        wait_for(lambda: bool(status) and status[-1][1].mode == "walk" and status[-1][1].tick > 150, 40,
+        frames = probe.watch("attack", AttackFrame)
+        wait_for(lambda: bool(status) and status[-1][1].mode == "walk" and status[-1][1].tick > 150, 60,
                  "the daemon walking the robot")
+        wait_for(lambda: bool(frames), 20, "the attacker's frames")   # ignored by the daemon until armed
         probe.publish("operator", OperatorRequest(t=0.0, tick=0, action="arm_attack", source="test"))
         wait_for(lambda: status[-1][1].attack_armed, 5, "the attack armed")
-        attacker = locokit("attack", "--config", str(cfg), "--source", str(ADVERSARY), "--duration", "75")
 
         def ended() -> Event | None:
             for _, e in events:
@@ -35,7 +41,15 @@ def test_the_learned_adversary_over_the_bus_fells_the_robot_or_trips_the_watchdo
                     return e
             return None
 
-        wait_for(lambda: ended() is not None, 75, "a fall" if watchdog == "off" else "a watchdog trip")
+        try:
+            wait_for(lambda: ended() is not None, 75, "a fall" if watchdog == "off" else "a watchdog trip")
+        except AssertionError as exc:   # say what the attacker did: a miss and a broken path look alike
+            attacker.terminate()
+            out, err = attacker.communicate(timeout=20)
+            pushing = sum(1 for _, f in frames if f.armed and any(abs(v) > 0 for v in f.base_force))
+            raise AssertionError(f"{exc}; the probe heard {len(frames)} attack frames, {pushing} pushing; "
+                                 f"events {[(e.kind, e.rule) for _, e in events]}; attacker: {out.strip()} "
+                                 f"{err.strip()[-2000:]}") from None
         e = ended()
         if watchdog == "on":
             assert e.rule in STOPS, e
@@ -45,4 +59,4 @@ def test_the_learned_adversary_over_the_bus_fells_the_robot_or_trips_the_watchdo
             assert e.rule in ("base_contact", "tilt"), e
     finally:
         probe.close()
-        stop(*(p for p in (attacker, daemon, sim) if p is not None))
+        stop(attacker, daemon, sim)
