@@ -22,7 +22,7 @@ from attacker.envelope import AttackVector
 from attacker.observation import AttackObservation, observation_from_bus
 from attacker.sources import AttackSource
 from bus import topics
-from bus.messages import AttackFrame, SensorFrame, StateEstimate, TwistCommand
+from bus.messages import AttackFrame, SensorFrame, StateEstimate, Status
 from bus.transport import Transport
 
 log = logging.getLogger("locokit.attack")
@@ -57,18 +57,21 @@ def frame_of(vec: AttackVector, *, t: float, tick: int, armed: bool) -> AttackFr
 
 
 class _Observer:
-    """The newest estimate, sensor frame and twist on the bus, as an AttackObservation."""
+    """The newest estimate, sensor frame and daemon status on the bus, as an AttackObservation.
+
+    The command observed is the one the daemon follows, from its status: a twist on the `twist` topic
+    may be one the daemon ignores (not its operator's), and `run --twist` is on no topic at all."""
 
     def __init__(self, transport: Transport, robot_id: str) -> None:
         self._state = transport.subscribe(topics.key(robot_id, "state"), StateEstimate, "latest")
         self._sensors = transport.subscribe(topics.key(robot_id, "sensors"), SensorFrame, "latest")
-        self._twist = transport.subscribe(topics.key(robot_id, "twist"), TwistCommand, "latest")
+        self._status = transport.subscribe(topics.key(robot_id, "status"), Status, "latest")
 
     def latest(self) -> AttackObservation | None:
-        state, frame = self._state.latest(), self._sensors.latest()
-        if state is None or frame is None:
+        state, frame, status = self._state.latest(), self._sensors.latest(), self._status.latest()
+        if state is None or frame is None or status is None or not np.isfinite(status.twist).all():
             return None   # nothing heard yet: the source decides what an unobserved tick proposes
-        return observation_from_bus(state, frame, self._twist.latest())
+        return observation_from_bus(state, frame, status.twist)
 
 
 def run_attack_loop(source: AttackSource, transport: Transport, clock: LoopClock, *, robot_id: str, rate_hz: float,

@@ -164,6 +164,9 @@ class Status(Message):
     trip_rule: str = field(default="", metadata=_doc("the rule that latched damp, if any"))
     operator: str = field(default="", metadata=_doc("the console in charge ('' none: any sender commands)"))
     watchdog: bool = field(default=True, metadata=_doc("the watchdog's rules are on (off: sim comparison runs)"))
+    twist: Vec3 = field(default_factory=lambda: np.full(3, np.nan), metadata=_doc(
+        "the operator's twist the daemon follows (the operator's on the bus, else run --twist), before the policy's "
+        "command ranges and any attack, vx vy wz (nan from daemons before this field)"))
 
 
 @dataclass(frozen=True, slots=True)

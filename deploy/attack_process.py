@@ -1,14 +1,12 @@
 """`locokit attack`: a source's proposals on the Zenoh bus, as a process of its own.
 
 The session is the run config's `[bus.console]` (it reaches the daemon). A source that observes
-(`learned`) also listens on a free local port, so that gossip introduces it to the peers whose
-topics it needs and that do not listen themselves: the operator console's `twist`. The daemon
-publishes `state`; `sensors` come from `locokit sim`, which listens.
+(`learned`) reads `state` and `status` from the daemon and `sensors` from `locokit sim`, which
+listens, so gossip introduces the two.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import threading
 from collections.abc import Mapping
 from typing import Any
@@ -34,10 +32,7 @@ def run_attack(cfg: RunConfig, source: str, *, seed: int = 0, rate_hz: float | N
         torch.set_num_threads(1)   # one small network at a few Hz: a thread pool would only steal the daemon's core
     # sized by this process's copy of the robot's [attack] table; the daemon enforces its own
     src = make_source(source, cfg.robot.attack, period_s=1.0 / rate_hz, **dict(options or {}))
-    zcfg = cfg.bus.console
-    if src.observes and not zcfg.listen:
-        zcfg = dataclasses.replace(zcfg, listen=("tcp/127.0.0.1:0",))
-    transport = ZenohTransport(zcfg)
+    transport = ZenohTransport(cfg.bus.console)
     try:
         return run_attack_loop(src, transport, WallClock(spin_s=0.0), robot_id=cfg.robot_id, rate_hz=rate_hz,
                                rng=np.random.default_rng(seed), duration_s=duration_s, scale=scale, stop=stop)

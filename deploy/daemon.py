@@ -487,7 +487,7 @@ class Daemon:
             missed_deadlines=self.stats.missed, tilt_rad=tilt,
             estimator_healthy=bool(estimate.healthy) if estimate is not None else False,
             attack_armed=self.attack_armed, trip_rule=self.trip_rule, operator=self.gate.operator,
-            watchdog=self.watchdog is not None,
+            watchdog=self.watchdog is not None, twist=self.twist,
         ))
         a = self.attack
         tr.publish(key["attack/applied"], AttackFrame(

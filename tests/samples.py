@@ -49,7 +49,7 @@ def sample_message(msg_type: type):
                            attack_clamped=2, attack_rate_limited=5),
         m.Status: dict(mode="walk", loop_rate_hz=50.0, period_error_ms=0.1, compute_ms=0.4, missed_deadlines=0,
                        tilt_rad=0.02, estimator_healthy=True, attack_armed=False, trip_rule="", operator="console-1",
-                       watchdog=True),
+                       watchdog=True, twist=np.array([0.4, 0.0, -0.1])),
         m.Event: dict(kind="trip", rule="tilt", value=1.1, threshold=1.0, detail="test"),
         m.AttackFrame: dict(armed=True, command=v3, orientation_error=v3 * 0.1, base_force=v3 * 10,
                             foot_forces=np.arange(12.0).reshape(4, 3)),

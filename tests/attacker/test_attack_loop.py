@@ -2,17 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import numpy as np
 import pytest
 
 from attacker.adversary_export import export_random_adversary
-from attacker.attack_loop import run_attack_loop
+from attacker.attack_loop import _Observer, run_attack_loop
 from attacker.envelope import EnvelopeConfig
 from attacker.sources import make_source
 from bus.inproc import InProcessTransport
-from bus.messages import AttackFrame, SensorFrame, StateEstimate, TwistCommand
+from bus.messages import AttackFrame, SensorFrame, StateEstimate, Status, TwistCommand
 from bus.topics import key
 from deploy.clock import SimClock
 from tests.samples import sample_message
@@ -27,7 +28,7 @@ def _run(name: str, *, rate_hz: float = 50.0, clock=None, publish_inputs: bool =
         clock = clock or SimClock(start_s=10.0)
         if publish_inputs:   # what the daemon, the sim and the console put on the bus every tick
             inputs = [(key("a1", topic), sample_message(msg)) for topic, msg in
-                      (("state", StateEstimate), ("sensors", SensorFrame), ("twist", TwistCommand))]
+                      (("state", StateEstimate), ("sensors", SensorFrame), ("status", Status))]
             clock.on_advance(lambda t: [bus.publish(k, m) for k, m in inputs])
         report = run_attack_loop(source, bus, clock, robot_id="a1", rate_hz=rate_hz,
                                  rng=np.random.default_rng(0), **kw)
@@ -109,6 +110,20 @@ def test_a_learned_adversary_observes_the_bus_and_attacks_at_its_rate(tmp_path):
     assert not np.any(commands[0])
     changes = np.flatnonzero(np.any(np.diff(commands, axis=0) != 0, axis=1)) + 1
     np.testing.assert_array_equal(changes, [1, 10, 20, 30, 40])
+
+
+def test_the_command_observed_is_the_one_the_daemon_follows():
+    with InProcessTransport() as bus:
+        observer = _Observer(bus, "a1")
+        bus.publish(key("a1", "state"), sample_message(StateEstimate))
+        bus.publish(key("a1", "sensors"), sample_message(SensorFrame))
+        bus.publish(key("a1", "twist"), dataclasses.replace(sample_message(TwistCommand), vx=1.0))
+        assert observer.latest() is None   # no status from the daemon yet: a twist on the bus may be refused
+        status = sample_message(Status)
+        bus.publish(key("a1", "status"), status)
+        np.testing.assert_array_equal(observer.latest().command, status.twist)
+        bus.publish(key("a1", "status"), dataclasses.replace(status, twist=np.full(3, np.nan)))   # an older daemon
+        assert observer.latest() is None
 
 
 def test_a_learned_adversary_with_nothing_on_the_bus_proposes_zero(tmp_path):

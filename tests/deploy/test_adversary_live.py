@@ -3,6 +3,7 @@ the robot (watchdog off) or trips the watchdog before the fall (watchdog on), as
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from bus.messages import AttackFrame, Event, OperatorRequest, Status
@@ -32,6 +33,7 @@ def test_the_learned_adversary_over_the_bus_fells_the_robot_or_trips_the_watchdo
         wait_for(lambda: bool(status) and status[-1][1].mode == "walk" and status[-1][1].tick > 150, 60,
                  "the daemon walking the robot")
         wait_for(lambda: bool(frames), 20, "the attacker's frames")   # ignored by the daemon until armed
+        np.testing.assert_allclose(status[-1][1].twist, [0.3, 0.0, 0.0])   # the command the adversary observes
         probe.publish("operator", OperatorRequest(t=0.0, tick=0, action="arm_attack", source="test"))
         wait_for(lambda: status[-1][1].attack_armed, 5, "the attack armed")
 

@@ -138,6 +138,7 @@ def test_one_operator_commands_and_anyone_can_stop(cfg):
         bus.send("heartbeat", Heartbeat, source="a", seq=1)
         s.daemon.run(0.02)
         assert s.daemon.mode == "walk" and s.daemon.refused_twists == 1 and not s.daemon.attack_armed
+        np.testing.assert_array_equal(bus.status.latest().twist, [0.3, 0.0, 0.0])   # the twist it still follows
         kinds = [(e.kind, e.rule) for e in bus.events.take()]
         assert kinds == [("operator", "claim"), ("refused", "operator"), ("refused", "operator")]
 
