@@ -18,6 +18,7 @@ The buses are udp_multicast on this host (hop limit 0); the emulator runs MuJoCo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import re
 import socket
@@ -128,7 +129,15 @@ def main() -> int:
     print(f"tick_start_to_last_command: {_pct(tick_to_last)} (read + write, no policy compute)")
     _print_emulator(report_path)
     if not args.no_daemon:
-        _daemon_walk(cfg_path, args.duration, folder / "emu_walk.json")
+        lead = load_run_config(cfg_path).can.poll_lead_s
+        # The config's poll lead against none, alternating: this VM's noise drifts over minutes.
+        p99 = {}
+        for lead_s in (lead, 0.0, lead, 0.0) if lead > 0 else (0.0,):
+            p99.setdefault(lead_s, []).append(_daemon_walk(cfg_path, args.duration, folder / "emu_walk.json", lead_s))
+        if len(p99) == 2:
+            with_lead, without = np.mean(p99[lead]), np.mean(p99[0.0])
+            print(f"tick to last command p99, mean of the runs: poll lead {lead * 1e3:g} ms {with_lead:.3f} ms, "
+                  f"none {without:.3f} ms, ratio {with_lead / without:.2f}")
     return 0
 
 
@@ -146,9 +155,11 @@ def _print_emulator(report_path: Path) -> None:
               f"real time, {r['skipped_steps']} steps skipped")
 
 
-def _daemon_walk(cfg_path: Path, duration_s: float, report_path: Path) -> None:
-    """The daemon walking the policy at 0.4 m/s against a fresh emulator; its bridge's timing."""
+def _daemon_walk(cfg_path: Path, duration_s: float, report_path: Path, poll_lead_s: float) -> float:
+    """The daemon walking the policy at 0.4 m/s against a fresh emulator; its bridge's timing, and the tick to
+    last command p99 (ms)."""
     cfg = load_run_config(cfg_path)
+    cfg = dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, poll_lead_s=poll_lead_s))
     emu = _emulator(cfg_path, duration_s + 40, report_path)
     try:
         time.sleep(2.0)
@@ -157,16 +168,18 @@ def _daemon_walk(cfg_path: Path, duration_s: float, report_path: Path) -> None:
         emu.terminate()
         emu.wait(timeout=30)
     t = summary["timing"]
-    print(f"daemon walk: {summary['ticks']} ticks (stand ramp, then {duration_s:.0f} s of walking at 0.4 m/s, "
-          f"{cfg.daemon.estimator}), fell {summary['fell']}, SCHED_FIFO {summary['realtime_scheduling']}, "
-          f"tick compute p50 {t['compute_ms']['p50']:.3f} / p99 {t['compute_ms']['p99']:.3f} ms, missed deadlines "
-          f"{t['missed_deadlines']}")
+    print(f"daemon walk, poll lead {poll_lead_s * 1e3:g} ms: {summary['ticks']} ticks (stand ramp, then "
+          f"{duration_s:.0f} s of walking at 0.4 m/s, {cfg.daemon.estimator}), fell {summary['fell']}, "
+          f"SCHED_FIFO {summary['realtime_scheduling']}, tick compute p50 {t['compute_ms']['p50']:.3f} / p99 "
+          f"{t['compute_ms']['p99']:.3f} ms, missed deadlines {t['missed_deadlines']}")
     for name, v in summary["bridge_timing_ms"].items():
-        print(f"daemon_{name}: p50 {v['p50']:.3f} p99 {v['p99']:.3f} max {v['max']:.3f} ms")
+        if v["p50"] is not None:   # a prefetched poll has no round trip of its own
+            print(f"daemon_{name}: p50 {v['p50']:.3f} p99 {v['p99']:.3f} max {v['max']:.3f} ms")
     v = summary["bridge_timing_ms"]["tick_to_last_command"]
     print(f"target: the 12 commands within 2 ms of the tick (p99): {v['p99']:.3f} ms -> "
           f"{'met' if v['p99'] <= 2.0 else 'NOT met'}")
     _print_emulator(report_path)
+    return v["p99"]
 
 
 if __name__ == "__main__":

@@ -172,13 +172,18 @@ class Daemon:
         if self.tick_count == 0:  # a later run() continues where the last one left off
             first = "stand" if self.target_mode == "walk" else self.target_mode
             self._request(first, f"startup (--mode {self.target_mode})")
+        # A bridge that polls its motors (the CAN bridge) may be asked ahead of the tick, so that the tick finds
+        # the state in rather than waiting out the bus's round trip (real time only: lockstep has no bus).
+        prefetch = getattr(self.stack.bridge, "prefetch", None)
+        lead = 0.0 if self.stack.lockstep or prefetch is None else getattr(self.stack.bridge, "poll_lead_s", 0.0)
         k = 0
         while k < n_ticks:
             deadline = t0 + k * self.period
             try:
-                while clock.wait_until(deadline, self._wake):
-                    self._wake.clear()
-                    self._estop_now(clock.now())
+                if lead > 0:
+                    self._wait(deadline - lead)
+                    self._prefetch(prefetch)
+                self._wait(deadline)
                 started = clock.now()
                 c0 = time.perf_counter_ns()
                 self.tick(started)
@@ -204,6 +209,19 @@ class Daemon:
         return self.stats.summary(
             ticks=self.tick_count, sim_time_s=clock.now() - t0, wall_time_s=time.perf_counter() - wall0,
         )
+
+    def _wait(self, t: float) -> None:
+        """Until `t` on the clock; an e-stop that arrives meanwhile is acted on at once."""
+        clock = self.stack.clock
+        while clock.wait_until(t, self._wake):
+            self._wake.clear()
+            self._estop_now(clock.now())
+
+    def _prefetch(self, prefetch) -> None:
+        try:
+            prefetch()
+        except Exception:   # the tick's read() polls again and reports what is wrong; the loop must go on
+            log.exception("polling the bridge ahead of tick %d failed", self.tick_count)
 
     def tick(self, t: float) -> None:
         """One control tick at time `t` on the daemon's clock."""

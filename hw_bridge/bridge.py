@@ -102,7 +102,11 @@ class CanBridge:
         self.send_latency_s: list[float] = []  # write(): from the call to the last frame sent
         self.exchange_s: list[float] = []      # read(): from the poll's first frame to the last reply
         self.command_latency_s: list[float] = []  # the tick: from read() called to the last command frame sent
+        self.state_age_s: list[float] = []     # from the poll read() used to the last command frame sent
         self._read_at: float | None = None
+        self._polled: tuple[float, float] | None = None   # a poll sent ahead of read() (prefetch): first, last frame
+        self._poll_at: float | None = None     # the poll the current tick's state came from (its first frame)
+        self.poll_lead_s = config.poll_lead_s  # how long before the tick the daemon calls prefetch() (0: never)
         self._sent_at = 0.0                    # the clock after the newest send's last frame
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -227,6 +231,7 @@ class CanBridge:
         _keep(self.send_latency_s, self._sent_at - t0)
         if self._read_at is not None:   # once per tick: read(), then this write()
             _keep(self.command_latency_s, self._sent_at - self._read_at)
+            _keep(self.state_age_s, self._sent_at - self._poll_at)
             self._read_at = None
         return JointCommand(t=cmd.t, tick=cmd.tick, joint_names=self.joint_names, q_des=applied[0],
                             dq_des=applied[1], kp=applied[2], kd=applied[3], tau_ff=applied[4])
@@ -234,7 +239,14 @@ class CanBridge:
     def timing_samples(self) -> dict[str, list[float]]:
         """The newest timing samples, seconds (what `locokit run`'s summary reports as `bridge_timing_ms`)."""
         return {"read_round_trip": list(self.exchange_s), "write_to_last_frame": list(self.send_latency_s),
-                "tick_to_last_command": list(self.command_latency_s)}
+                "tick_to_last_command": list(self.command_latency_s), "poll_to_last_command": list(self.state_age_s)}
+
+    def prefetch(self) -> None:
+        """Poll every motor now, ahead of the tick, so that the tick's read() finds the replies in (and does not
+        wait out the round trip). The daemon calls it `poll_lead_s` before each tick; the state read is then that
+        much older, which `poll_to_last_command` reports. Before open() it does nothing."""
+        if self._opened and self._polled is None:
+            self._polled = self._poll()
 
     def reset_faults(self) -> bool:
         """The operator's reset: clears the latched fault if every motor answered on the last read."""
@@ -306,18 +318,27 @@ class CanBridge:
             time.sleep(0.005)
         return []
 
-    def _exchange(self) -> list[str]:
-        """One state exchange: take what arrived since the last one, poll every motor, collect; the faults."""
-        cfg = self.config
+    def _poll(self) -> tuple[float, float]:
+        """Take what arrived since the last exchange, then ask every motor for its state (a repeat of its last
+        command); the clock at the poll's first and last frame."""
         self.bus.drain()
         self._take(self.bus.take_replies())
         t_first = self._clock()
-        t_poll = self._send(self._frames) if self._frames else t_first
+        return t_first, self._send(self._frames) if self._frames else t_first
+
+    def _exchange(self) -> list[str]:
+        """One state exchange: the poll (sent now, or ahead by prefetch()), its replies; the faults."""
+        cfg = self.config
+        prefetched = self._polled is not None
+        t_first, t_poll = self._polled if prefetched else self._poll()
+        self._polled = None
+        self._poll_at = t_first
         deadline = t_poll + cfg.reply_timeout_s
         self.bus.receive(deadline, self.joint_names)
         replies = self.bus.take_replies()
         self._take(replies)
-        _keep(self.exchange_s, self._clock() - t_first)
+        if not prefetched:   # a prefetched poll's replies waited for the tick: no round trip to see
+            _keep(self.exchange_s, self._clock() - t_first)
         faults = []
         now = self._clock()
         for i, j in enumerate(self.joint_names):

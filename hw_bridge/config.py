@@ -85,6 +85,9 @@ class CanConfig:
     # replies; a motor whose reply is missing or later than this on `missed_replies` consecutive ticks is a fault.
     reply_timeout_s: float = 0.003
     missed_replies: int = 2
+    # The daemon polls this long before each tick (CanBridge.prefetch), so that the tick finds the replies in and
+    # its commands leave sooner; 0: read() polls at the tick and waits for the round trip.
+    poll_lead_s: float = 0.0
     startup_margin_rad: float = 0.1   # start-up accepts positions this far outside the URDF limits
     startup_attempts: int = 3         # probes per motor before start-up refuses a silent one
     shutdown_damping_s: float = 1.0   # close(): damp this long (kp 0, the robot's [damp] kd), then exit motor mode
@@ -97,6 +100,7 @@ class CanConfig:
         require(bool(self.motors), "motors", "one motor per joint in [can.motors]", self.motors)
         require(0 < self.reply_timeout_s <= 0.01, "reply_timeout_s", "0 < s <= 0.01 (a tick is 0.02 s)",
                 self.reply_timeout_s)
+        require(0 <= self.poll_lead_s <= 0.01, "poll_lead_s", "0 <= s <= 0.01 (a tick is 0.02 s)", self.poll_lead_s)
         require(self.missed_replies >= 1, "missed_replies", ">= 1 consecutive ticks", self.missed_replies)
         require(0 <= self.startup_margin_rad <= 0.5, "startup_margin_rad", "0..0.5 rad", self.startup_margin_rad)
         require(self.startup_attempts >= 1, "startup_attempts", ">= 1", self.startup_attempts)

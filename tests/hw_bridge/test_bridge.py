@@ -99,6 +99,26 @@ def test_activate_enters_motor_mode_with_damping_then_commands_hold_the_pose(rig
     assert frame.command_tick == 49
 
 
+def test_a_poll_sent_ahead_of_the_tick_is_what_read_takes(rig):
+    rig.bridge.open()
+    rig.bridge.activate()
+    sent = lambda: sum(c.sent for c in rig.bridge.bus.counters.values())   # noqa: E731
+    for k in range(5):
+        rig.bridge.read()
+        rig.bridge.write(_command(rig, k))
+    round_trips = len(rig.bridge.exchange_s)
+    before = sent()
+    rig.bridge.prefetch()
+    assert sent() == before + 12   # one poll frame per motor, now
+    frame = rig.bridge.read()
+    assert sent() == before + 12 and frame.bridge_fault == ""   # read() sent nothing: it took the replies
+    assert np.max(np.abs(frame.q - rig.default_q())) < 0.15
+    assert len(rig.bridge.exchange_s) == round_trips   # no round trip of its own to report
+    rig.bridge.write(_command(rig, 5))
+    timing = rig.bridge.timing_samples()
+    assert timing["poll_to_last_command"][-1] >= timing["tick_to_last_command"][-1] > 0
+
+
 def test_the_torque_cap_limits_the_spring_and_the_feed_forward(rig):
     rig.bridge.open()
     rig.bridge.activate()

@@ -61,9 +61,10 @@ class Run:
         self.transport.close()
 
 
-@pytest.fixture
-def run():
-    r = Run()
+@pytest.fixture(params=[0.0, 0.003], ids=["poll_at_tick", "poll_ahead"])
+def run(request):
+    """Both ways the daemon polls: in the tick's read(), and ahead of the tick (`poll_lead_s`, a1_hw.toml's)."""
+    r = Run(poll_lead_s=request.param)
     yield r
     r.close()
 
@@ -71,7 +72,9 @@ def run():
 CASES = [
     # (fault, what the trip names, ticks from onset to the detection rule firing)
     (InjectedFault("drop", "FR_calf_joint", 0.0), "motor FR_calf_joint (bus leg_fr, id 3): no reply", 2),
-    (InjectedFault("delay", "FL_thigh_joint", 0.0, param=30.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
+    # 50 ms: more than two ticks late. Between one and two ticks late (25-45 ms here) a late reply lands in a later
+    # poll's window and passes for its answer: MIT replies carry no sequence number (docs/hardware.md, Faults).
+    (InjectedFault("delay", "FL_thigh_joint", 0.0, param=50.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
      2),
     (InjectedFault("corrupt", "RR_hip_joint", 0.0), "motor RR_hip_joint (bus leg_rr, id 1): no reply", 2),
     (InjectedFault("silent", "RL_thigh_joint", 0.0), "motor RL_thigh_joint (bus leg_rl, id 2): no reply", 2),
