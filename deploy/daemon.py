@@ -51,6 +51,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("locokit.daemon")
 SETTLE_S = 1.0  # after the stand ramp, before the standing height counts
+# A bridge polled ahead of the tick takes its replies until this long before the tick, so the tick starts on time.
+PREFETCH_MARGIN_S = 0.0005
 
 
 @dataclass
@@ -182,7 +184,8 @@ class Daemon:
             try:
                 if lead > 0:
                     self._wait(deadline - lead)
-                    self._prefetch(prefetch)
+                    # it may take replies until shortly before the tick, not past it
+                    self._prefetch(prefetch, deadline - PREFETCH_MARGIN_S - clock.now())
                 self._wait(deadline)
                 started = clock.now()
                 c0 = time.perf_counter_ns()
@@ -217,9 +220,9 @@ class Daemon:
             self._wake.clear()
             self._estop_now(clock.now())
 
-    def _prefetch(self, prefetch) -> None:
+    def _prefetch(self, prefetch, wait_s: float) -> None:
         try:
-            prefetch()
+            prefetch(wait_s)
         except Exception:   # the tick's read() polls again and reports what is wrong; the loop must go on
             log.exception("polling the bridge ahead of tick %d failed", self.tick_count)
 

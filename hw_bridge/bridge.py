@@ -241,12 +241,16 @@ class CanBridge:
         return {"read_round_trip": list(self.exchange_s), "write_to_last_frame": list(self.send_latency_s),
                 "tick_to_last_command": list(self.command_latency_s), "poll_to_last_command": list(self.state_age_s)}
 
-    def prefetch(self) -> None:
-        """Poll every motor now, ahead of the tick, so that the tick's read() finds the replies in (and does not
-        wait out the round trip). The daemon calls it `poll_lead_s` before each tick; the state read is then that
-        much older, which `poll_to_last_command` reports. Before open() it does nothing."""
+    def prefetch(self, wait_s: float = 0.0) -> None:
+        """Poll every motor now, ahead of the tick, and take the replies that come within `wait_s` (and within
+        the reply timeout), so that the tick's read() finds them taken and does not wait out the round trip. The
+        daemon calls it `poll_lead_s` before each tick; the state read is then that much older, which
+        `poll_to_last_command` reports. Before open() it does nothing."""
         if self._opened and self._polled is None:
             self._polled = self._poll()
+            if wait_s > 0:
+                self.bus.receive(min(self._clock() + wait_s, self._polled[1] + self.config.reply_timeout_s),
+                                 self.joint_names)
 
     def reset_faults(self) -> bool:
         """The operator's reset: clears the latched fault if every motor answered on the last read."""
