@@ -117,6 +117,9 @@ def test_a_poll_sent_ahead_of_the_tick_is_what_read_takes(rig):
     rig.bridge.write(_command(rig, 5))
     timing = rig.bridge.timing_samples()
     assert timing["poll_to_last_command"][-1] >= timing["tick_to_last_command"][-1] > 0
+    rig.bridge.prefetch(0.05)   # and waits for the replies: the tick's read() finds them in
+    assert all(rig.bridge.bus.replies[j] for j in rig.cfg.robot.joint_names)
+    assert rig.bridge.read().bridge_fault == ""
 
 
 def test_the_torque_cap_limits_the_spring_and_the_feed_forward(rig):
