@@ -231,7 +231,8 @@ class CanBridge:
         _keep(self.send_latency_s, self._sent_at - t0)
         if self._read_at is not None:   # once per tick: read(), then this write()
             _keep(self.command_latency_s, self._sent_at - self._read_at)
-            _keep(self.state_age_s, self._sent_at - self._poll_at)
+            if self._poll_at is not None:
+                _keep(self.state_age_s, self._sent_at - self._poll_at)
             self._read_at = None
         return JointCommand(t=cmd.t, tick=cmd.tick, joint_names=self.joint_names, q_des=applied[0],
                             dq_des=applied[1], kp=applied[2], kd=applied[3], tau_ff=applied[4])
