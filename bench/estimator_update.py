@@ -5,8 +5,9 @@ The frames come from a lockstep walk of the default A1 policy (mixed commands, I
 frozen as in the daemon. Baselines measured in the same run, for the ratios: the leg kinematics
 alone (Pinocchio), and filterpy's predict + a 9-row update on the same 15-state filter alone.
 Also printed: each frame's fastest of the three passes (the same work each time), whose percentiles
-are the update's own cost without the interruptions of a shared VM. Target: update p99 <= 200 us,
-judged on all passes.
+are the update's own cost without the interruptions of a shared VM; and the recording walk's own
+updates, timed inside the lockstep daemon, where MuJoCo and the policy run between them. Target:
+update p99 <= 200 us, judged on all passes.
 
     .venv/bin/python bench/estimator_update.py [--config configs/a1_sim.toml] [--seconds 30]
 """
@@ -32,13 +33,25 @@ from deploy.policy_eval import DaemonSession  # noqa: E402
 from deploy.stack import make_estimator  # noqa: E402
 
 
-def record(cfg, seconds: float) -> list[SensorFrame]:
+def record(cfg, seconds: float) -> tuple[list[SensorFrame], np.ndarray]:
+    """The walk's sensor frames, and the time of each of the daemon's own estimator updates in it, us."""
     with DaemonSession(cfg, 0) as s:
         frames = s.stack.transport.subscribe(topics.key(cfg.robot_id, "sensors"), SensorFrame, "all")
+        est = s.stack.estimator
+        in_loop: list[int] = []
+        update = est.update
+
+        def timed_update(frame: SensorFrame):
+            t0 = time.perf_counter_ns()
+            out = update(frame)
+            in_loop.append(time.perf_counter_ns() - t0)
+            return out
+
+        est.update = timed_update
         for command in command_schedule(cfg, seconds, 5.0, 0):
             s.twist(command)
             s.daemon.run(5.0)
-        return frames.take()
+        return frames.take(), np.array(in_loop) * 1e-3
 
 
 def timed(fn, items) -> np.ndarray:
@@ -56,7 +69,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=30.0, help="length of the recorded walk (default 30)")
     args = ap.parse_args()
     cfg = load_run_config(args.config, estimator="ekf")
-    frames = record(cfg, args.seconds)
+    frames, in_loop = record(cfg, args.seconds)
     est = make_estimator(cfg)
     kin, ekf = est.kin, est.filter
     order = est._order.indices(frames[0].joint_names)
@@ -89,6 +102,9 @@ def main() -> None:
               f"max {x.max():8.1f} us")
     print(f"  {'per frame, its fastest pass':<32} p50 {np.percentile(best, 50):7.1f} us   "
           f"p99 {np.percentile(best, 99):7.1f} us   max {best.max():8.1f} us")
+    # The same updates inside the lockstep daemon, between MuJoCo's steps and the policy: colder caches.
+    print(f"  {'in the lockstep daemon':<32} p50 {np.percentile(in_loop, 50):7.1f} us   "
+          f"p99 {np.percentile(in_loop, 99):7.1f} us   max {in_loop.max():8.1f} us")
     p99 = np.percentile(update, 99)
     print(f"ratios (p50): update / kinematics {np.median(update) / np.median(kinematics):.1f}x, "
           f"update / filter {np.median(update) / np.median(kalman):.1f}x")
