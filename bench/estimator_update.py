@@ -6,7 +6,8 @@ frozen as in the daemon. Baselines measured in the same run, for the ratios: the
 alone (Pinocchio), and filterpy's predict + a 9-row update on the same 15-state filter alone.
 Also printed: each frame's fastest of the three passes (the same work each time), whose percentiles
 are the update's own cost without the interruptions of a shared VM; and the recording walk's own
-updates, timed inside the lockstep daemon, where MuJoCo and the policy run between them. Target:
+updates, timed inside the lockstep daemon, where MuJoCo and the policy run between them; and 500
+updates each after an 18 ms sleep, as a real-time tick finds the CPU. Target:
 update p99 <= 200 us, judged on all passes.
 
     .venv/bin/python bench/estimator_update.py [--config configs/a1_sim.toml] [--seconds 30]
@@ -63,6 +64,22 @@ def timed(fn, items) -> np.ndarray:
     return out * 1e-3
 
 
+SLEEP_S = 0.018      # most of a 20 ms period
+SLEPT_FRAMES = 500
+
+
+def _after_sleep(est, frames: list[SensorFrame]) -> np.ndarray:
+    """Each update timed after a sleep of SLEEP_S, us."""
+    est.reset()
+    out = np.empty(len(frames))
+    for i, f in enumerate(frames):
+        time.sleep(SLEEP_S)
+        t0 = time.perf_counter_ns()
+        est.update(f)
+        out[i] = time.perf_counter_ns() - t0
+    return out * 1e-3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", default=str(ROOT / "configs" / "a1_sim.toml"))
@@ -91,6 +108,8 @@ def main() -> None:
         kinematics.append(timed(lambda qd: kin.evaluate(*qd), joints))
         ekf.reset(np.eye(3), np.zeros(3))
         kalman.append(timed(filter_only, frames))
+    # What a real-time tick sees: the update after the loop slept most of a period (the host runs others meanwhile).
+    after_sleep = _after_sleep(est, frames[:SLEPT_FRAMES])
     # Every pass does the same work frame by frame: a frame's fastest pass is its cost without this VM's
     # interruptions, which land on different frames in different passes.
     best = np.min(update, axis=0)
@@ -105,6 +124,8 @@ def main() -> None:
     # The same updates inside the lockstep daemon, between MuJoCo's steps and the policy: colder caches.
     print(f"  {'in the lockstep daemon':<32} p50 {np.percentile(in_loop, 50):7.1f} us   "
           f"p99 {np.percentile(in_loop, 99):7.1f} us   max {in_loop.max():8.1f} us")
+    print(f"  {'after an 18 ms sleep (500)':<32} p50 {np.percentile(after_sleep, 50):7.1f} us   "
+          f"p99 {np.percentile(after_sleep, 99):7.1f} us   max {after_sleep.max():8.1f} us")
     p99 = np.percentile(update, 99)
     print(f"ratios (p50): update / kinematics {np.median(update) / np.median(kinematics):.1f}x, "
           f"update / filter {np.median(update) / np.median(kalman):.1f}x")
