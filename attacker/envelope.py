@@ -127,6 +127,8 @@ class Envelope:
 
     def step(self, proposal: AttackVector | None) -> AttackVector:
         """One tick: clamp `proposal` (None: zero, e.g. disarmed or expired) and rate-limit toward it."""
+        if proposal is None and not self.applied.any():   # every tick without an attack: a tenth of the work
+            return AttackVector.from_flat(self.applied, self.n_feet)
         target = np.zeros_like(self.limit) if proposal is None else proposal.flat()
         if not np.all(np.isfinite(target)):
             target = np.where(np.isfinite(target), target, 0.0)   # a nan proposes nothing, counted as clamped
