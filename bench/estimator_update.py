@@ -55,9 +55,12 @@ def record(cfg, seconds: float) -> tuple[list[SensorFrame], np.ndarray]:
         return frames.take(), np.array(in_loop) * 1e-3
 
 
-def timed(fn, items) -> np.ndarray:
+def timed(fn, items, pause_s: float = 0.0) -> np.ndarray:
+    """fn(item) timed for each item, us; `pause_s`: a sleep before each call, outside its time."""
     out = np.empty(len(items))
     for i, item in enumerate(items):
+        if pause_s:
+            time.sleep(pause_s)
         t0 = time.perf_counter_ns()
         fn(item)
         out[i] = time.perf_counter_ns() - t0
@@ -66,18 +69,6 @@ def timed(fn, items) -> np.ndarray:
 
 SLEEP_S = 0.018      # most of a 20 ms period
 SLEPT_FRAMES = 500
-
-
-def _after_sleep(est, frames: list[SensorFrame]) -> np.ndarray:
-    """Each update timed after a sleep of SLEEP_S, us."""
-    est.reset()
-    out = np.empty(len(frames))
-    for i, f in enumerate(frames):
-        time.sleep(SLEEP_S)
-        t0 = time.perf_counter_ns()
-        est.update(f)
-        out[i] = time.perf_counter_ns() - t0
-    return out * 1e-3
 
 
 def main() -> None:
@@ -109,7 +100,8 @@ def main() -> None:
         ekf.reset(np.eye(3), np.zeros(3))
         kalman.append(timed(filter_only, frames))
     # What a real-time tick sees: the update after the loop slept most of a period (the host runs others meanwhile).
-    after_sleep = _after_sleep(est, frames[:SLEPT_FRAMES])
+    est.reset()
+    after_sleep = timed(est.update, frames[:SLEPT_FRAMES], pause_s=SLEEP_S)
     # Every pass does the same work frame by frame: a frame's fastest pass is its cost without this VM's
     # interruptions, which land on different frames in different passes.
     best = np.min(update, axis=0)
