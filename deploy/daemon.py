@@ -32,6 +32,7 @@ from bus.messages import (
     OperatorRequest,
     Perturbation,
     SensorFrame,
+    StateEstimate,
     Status,
     TickRecord,
     TwistCommand,
@@ -53,6 +54,19 @@ log = logging.getLogger("locokit.daemon")
 SETTLE_S = 1.0  # after the stand ramp, before the standing height counts
 # A bridge polled ahead of the tick takes its replies until this long before the tick, so the tick starts on time.
 PREFETCH_MARGIN_S = 0.0005
+
+
+@dataclass(frozen=True, slots=True)
+class Sensed:
+    """A tick's sensing: the bridge's frame (None: no frame, so damp), its joint state in robot order, the
+    simulator's ground truth (if any) and the estimate."""
+
+    frame: SensorFrame | None
+    q: np.ndarray | None = None
+    dq: np.ndarray | None = None
+    tau: np.ndarray | None = None
+    truth: GroundTruth | None = None
+    estimate: StateEstimate | None = None
 
 
 @dataclass
@@ -113,6 +127,7 @@ class Daemon:
         self._stand_t0 = 0.0
         self._startup_walk = target_mode == "walk"  # once: stand, then walk when the ramp is done
         self._last_frame: SensorFrame | None = None
+        self._sensed: Sensed | BaseException | None = None   # sensed ahead of the next tick, or how that failed
         self._last_estimate = None
         self._empty = np.zeros(0)
         self._tick_io = (np.zeros(3), self._empty, self._empty)   # command, observation, action of this tick
@@ -175,9 +190,11 @@ class Daemon:
             first = "stand" if self.target_mode == "walk" else self.target_mode
             self._request(first, f"startup (--mode {self.target_mode})")
         # A bridge that polls its motors (the CAN bridge) may be asked ahead of the tick, so that the tick finds
-        # the state in rather than waiting out the bus's round trip (real time only: lockstep has no bus).
+        # the state in rather than waiting out the bus's round trip (real time only: lockstep has no bus). The
+        # state is then estimated at once, so the tick itself only decides and sends.
         prefetch = getattr(self.stack.bridge, "prefetch", None)
         lead = 0.0 if self.stack.lockstep or prefetch is None else getattr(self.stack.bridge, "poll_lead_s", 0.0)
+        at_tick = getattr(self.stack.bridge, "at_tick", None)
         k = 0
         while k < n_ticks:
             deadline = t0 + k * self.period
@@ -186,11 +203,15 @@ class Daemon:
                     self._wait(deadline - lead)
                     # it may take replies until shortly before the tick, not past it
                     self._prefetch(prefetch, deadline - PREFETCH_MARGIN_S - clock.now())
+                    self._sense_ahead(clock.now())
                 self._wait(deadline)
                 started = clock.now()
+                if at_tick is not None:
+                    at_tick()
                 c0 = time.perf_counter_ns()
                 self.tick(started)
             except KeyboardInterrupt:  # Ctrl-C: leave the robot damped, not holding its last command
+                self._sensed = None
                 self._request("damp", "interrupted (SIGINT)")
                 self._publish(clock.now(), None, None, self._safe_damping(clock.now()))
                 self._monitor.flush()
@@ -223,38 +244,30 @@ class Daemon:
     def _prefetch(self, prefetch, wait_s: float) -> None:
         try:
             prefetch(wait_s)
-        except Exception:   # the tick's read() polls again and reports what is wrong; the loop must go on
+        except Exception:   # read() polls again and reports what is wrong; the loop must go on
             log.exception("polling the bridge ahead of tick %d failed", self.tick_count)
 
+    def _sense_ahead(self, t: float) -> None:
+        try:
+            self._sensed = self._sense(t)
+        except Exception as exc:   # raised again in the tick, which damps as it would have
+            self._sensed = exc
+
     def tick(self, t: float) -> None:
-        """One control tick at time `t` on the daemon's clock."""
+        """One control tick at time `t` on the daemon's clock: sense (unless done ahead of it), then decide and
+        send."""
+        sensed, self._sensed = self._sensed, None
         truth: GroundTruth | None = None
         estimate = None
         command: JointCommand | None = None
         wd = self.watchdog
         self._tick_io = (np.zeros(3), self._empty, self._empty)
         try:
-            frame = self._read(t)
-            if frame is not None:
-                q, dq, tau = self._joint_state(frame)
-                if wd is not None:
-                    self._check(wd.check_inputs(t, self.tick_count, frame, q, dq), t)
-                truth = self.stack.truth.ground_truth() if self.stack.truth is not None else None
-                ekf = self.stack.estimator
-                estimate = estimate_from_truth(truth) if ekf is None else ekf.update(frame)
-                self._last_estimate = estimate
-                if wd is not None and self.mode in ("stand", "walk"):
-                    if not estimate.healthy:
-                        self._trip("estimator", t, value=estimate.nis_mean,
-                                   threshold=ekf.config.health.divergence_nis,
-                                   detail=f"estimator unhealthy: {ekf.diagnosis()}")
-                    ramp_done = self.mode == "walk" or t - self._stand_t0 >= self.robot.stand.ramp_s
-                    self._check(wd.check_motion(estimate, q, tau, joint_limits=ramp_done), t)
-                shadow = self.stack.shadow_watchdog
-                if shadow is not None and self.shadow_trip is None and self.mode == "walk":
-                    trip = shadow.check_motion(estimate, q, tau, joint_limits=True)
-                    if trip is not None:
-                        self.shadow_trip = (t, trip)
+            if isinstance(sensed, BaseException):
+                raise sensed
+            if sensed is None:
+                sensed = self._sense(t)
+            frame, q, dq, truth, estimate = sensed.frame, sensed.q, sensed.dq, sensed.truth, sensed.estimate
             self._operator_inputs(t)
             if wd is not None:
                 self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator), t)
@@ -273,6 +286,32 @@ class Daemon:
         self._publish(t, truth, estimate, command)
         self._monitor.flush()
         self.tick_count += 1
+
+    def _sense(self, t: float) -> Sensed:
+        """Read the bridge, check its inputs, estimate the state and check the motion (trips land here)."""
+        wd = self.watchdog
+        frame = self._read(t)
+        if frame is None:
+            return Sensed(None)
+        q, dq, tau = self._joint_state(frame)
+        if wd is not None:
+            self._check(wd.check_inputs(t, self.tick_count, frame, q, dq), t)
+        truth = self.stack.truth.ground_truth() if self.stack.truth is not None else None
+        ekf = self.stack.estimator
+        estimate = estimate_from_truth(truth) if ekf is None else ekf.update(frame)
+        self._last_estimate = estimate
+        if wd is not None and self.mode in ("stand", "walk"):
+            if not estimate.healthy:
+                self._trip("estimator", t, value=estimate.nis_mean, threshold=ekf.config.health.divergence_nis,
+                           detail=f"estimator unhealthy: {ekf.diagnosis()}")
+            ramp_done = self.mode == "walk" or t - self._stand_t0 >= self.robot.stand.ramp_s
+            self._check(wd.check_motion(estimate, q, tau, joint_limits=ramp_done), t)
+        shadow = self.stack.shadow_watchdog
+        if shadow is not None and self.shadow_trip is None and self.mode == "walk":
+            trip = shadow.check_motion(estimate, q, tau, joint_limits=True)
+            if trip is not None:
+                self.shadow_trip = (t, trip)
+        return Sensed(frame, q, dq, tau, truth, estimate)
 
     def _read(self, t: float) -> SensorFrame | None:
         try:

@@ -101,9 +101,10 @@ class CanBridge:
         # timing samples (the newest SEND_LATENCY_SAMPLES or so), seconds on the bridge's clock
         self.send_latency_s: list[float] = []  # write(): from the call to the last frame sent
         self.exchange_s: list[float] = []      # read(): from the poll's first frame to the last reply
-        self.command_latency_s: list[float] = []  # the tick: from read() called to the last command frame sent
+        self.command_latency_s: list[float] = []  # the tick's start (at_tick() or read()) to its last command frame
         self.state_age_s: list[float] = []     # from the poll read() used to the last command frame sent
-        self._read_at: float | None = None
+        self._read_at: float | None = None     # read() called (the tick's start unless at_tick() follows)
+        self._tick_at: float | None = None     # at_tick(), when the state was read ahead of the tick
         self._polled: tuple[float, float] | None = None   # a poll sent ahead of read() (prefetch): first, last frame
         self._poll_at: float | None = None     # the poll the current tick's state came from (its first frame)
         self.poll_lead_s = config.poll_lead_s  # how long before the tick the daemon calls prefetch() (0: never)
@@ -185,6 +186,7 @@ class CanBridge:
     # -- I/O -------------------------------------------------------------------------------
     def read(self) -> SensorFrame:
         self._read_at = self._clock()
+        self._tick_at = None
         if not self._opened:
             raise BridgeError("can bridge: read() before open()")
         faults = self._exchange()
@@ -229,11 +231,12 @@ class CanBridge:
         applied = self._send_command(*fields, q)
         self._command_tick = int(cmd.tick)
         _keep(self.send_latency_s, self._sent_at - t0)
-        if self._read_at is not None:   # once per tick: read(), then this write()
-            _keep(self.command_latency_s, self._sent_at - self._read_at)
+        if self._read_at is not None:   # once per tick: read() (and at_tick()), then this write()
+            start = self._read_at if self._tick_at is None else self._tick_at
+            _keep(self.command_latency_s, self._sent_at - start)
             if self._poll_at is not None:
                 _keep(self.state_age_s, self._sent_at - self._poll_at)
-            self._read_at = None
+            self._read_at = self._tick_at = None
         return JointCommand(t=cmd.t, tick=cmd.tick, joint_names=self.joint_names, q_des=applied[0],
                             dq_des=applied[1], kp=applied[2], kd=applied[3], tau_ff=applied[4])
 
@@ -252,6 +255,12 @@ class CanBridge:
             if wait_s > 0:
                 self.bus.receive(min(self._clock() + wait_s, self._polled[1] + self.config.reply_timeout_s),
                                  self.joint_names)
+
+    def at_tick(self) -> None:
+        """The daemon's tick starts now: `tick_to_last_command` counts from here when read() came before it (the
+        daemon reads and estimates ahead of the tick after a prefetch)."""
+        if self._read_at is not None:
+            self._tick_at = self._clock()
 
     def reset_faults(self) -> bool:
         """The operator's reset: clears the latched fault if every motor answered on the last read."""

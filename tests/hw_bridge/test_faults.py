@@ -167,3 +167,50 @@ def test_ctrl_c_in_the_daemon_damps_and_close_exits_motor_mode(run):
     assert eventually(run.damped_on_the_motors)
     run.rig.bridge.close()
     assert eventually(lambda: not any(fw.motor_mode for fw in run.rig.emulator.firmware.values()))
+
+
+def test_with_a_poll_lead_each_tick_finds_its_state_read_and_estimated_before_it_starts():
+    r = Run(poll_lead_s=0.003)
+    try:
+        clock, bridge, est = r.daemon.stack.clock, r.rig.bridge, r.daemon.stack.estimator
+        log: list[tuple[str, float]] = []
+
+        def logging(name, f):
+            def logged(*args):
+                log.append((name, clock.now()))
+                return f(*args)
+            return logged
+        for obj, name in ((bridge, "read"), (bridge, "at_tick"), (bridge, "write"), (est, "update")):
+            setattr(obj, name, logging(name, getattr(obj, name)))
+        r.ticks(20)
+        names = [n for n, _ in log]
+        assert names[:4] == ["read", "update", "at_tick", "write"]
+        assert names == names[:4] * 20   # every tick: sensed ahead, then started, then sent
+        for (_, read_t), (_, tick_t) in zip(log[0::4], log[2::4], strict=True):
+            assert 0 < tick_t - read_t < PERIOD
+        timing = bridge.timing_samples()
+        # the state's age runs from the poll, the lead before the tick; the tick's own latency from the tick
+        assert all(age - tick > 0.001 for age, tick in zip(timing["poll_to_last_command"][-20:],
+                                                            timing["tick_to_last_command"][-20:], strict=True))
+        assert r.trips() == [] and r.daemon.mode == "stand"
+    finally:
+        r.close()
+
+
+def test_a_failure_while_sensing_ahead_of_the_tick_damps_in_that_tick():
+    r = Run(poll_lead_s=0.003)
+    try:
+        r.ticks(10)
+        est = r.daemon.stack.estimator
+
+        def broken(frame):
+            raise RuntimeError("estimator broke")
+        est.update = broken
+        tick = r.daemon.tick_count
+        r.ticks(1)
+        trips = r.trips()
+        assert [(e.rule, e.tick) for e in trips] == [("exception", tick)]
+        assert "estimator broke" in trips[0].detail and r.daemon.mode == "damp"
+        assert eventually(r.damped_on_the_motors)
+    finally:
+        r.close()
