@@ -7,10 +7,11 @@ of a read (the poll's first frame to the last reply); write(): the call to its l
 tick's start (read() called) to the last command frame, without a policy's compute; the emulator's
 physics rate against real time. Then, against a fresh emulator, the daemon itself (`locokit run`'s
 run_daemon, SCHED_FIFO where allowed) walking the run config's policy on the ekf at 0.4 m/s: the same
-figures with the estimator's and the policy's compute in the tick. The command-timing target (issue 9): all
-12 commands out within 2 ms of the tick.
+figures with the estimator's and the policy's compute in the tick, timed from the tick's deadline; the walk runs
+four times, alternating the config's poll lead (or `--poll-lead-ms`) and none. The command-timing target (issue
+9): all 12 commands out within 2 ms of the tick.
 
-    .venv/bin/python bench/can_bus_load.py [--duration 30] [--no-daemon]
+    .venv/bin/python bench/can_bus_load.py [--duration 30] [--no-daemon] [--poll-lead-ms MS]
 
 The buses are udp_multicast on this host (hop limit 0); the emulator runs MuJoCo at 1 kHz in Python.
 """
@@ -69,6 +70,8 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--duration", type=float, default=30.0, help="seconds of 50 Hz ticks (default 30)")
     p.add_argument("--no-daemon", action="store_true", help="skip the second part (the daemon walking the policy)")
+    p.add_argument("--poll-lead-ms", type=float, default=None,
+                   help="the daemon walk's poll lead, ms (default: the config's [can] poll_lead_s)")
     args = p.parse_args()
     folder = Path(tempfile.mkdtemp(prefix="can_bus_load_"))
     cfg_path = _config(folder)
@@ -129,7 +132,7 @@ def main() -> int:
     print(f"tick_start_to_last_command: {_pct(tick_to_last)} (read + write, no policy compute)")
     _print_emulator(report_path)
     if not args.no_daemon:
-        lead = load_run_config(cfg_path).can.poll_lead_s
+        lead = load_run_config(cfg_path).can.poll_lead_s if args.poll_lead_ms is None else args.poll_lead_ms * 1e-3
         # The config's poll lead against none, alternating: this VM's noise drifts over minutes.
         p99 = {}
         for lead_s in (lead, 0.0, lead, 0.0) if lead > 0 else (0.0,):
@@ -171,7 +174,8 @@ def _daemon_walk(cfg_path: Path, duration_s: float, report_path: Path, poll_lead
     print(f"daemon walk, poll lead {poll_lead_s * 1e3:g} ms: {summary['ticks']} ticks (stand ramp, then "
           f"{duration_s:.0f} s of walking at 0.4 m/s, {cfg.daemon.estimator}), fell {summary['fell']}, "
           f"SCHED_FIFO {summary['realtime_scheduling']}, tick compute p50 {t['compute_ms']['p50']:.3f} / p99 "
-          f"{t['compute_ms']['p99']:.3f} ms, missed deadlines {t['missed_deadlines']}")
+          f"{t['compute_ms']['p99']:.3f} ms, period error p99 {t['period_error_ms']['p99']:.3f} ms, missed deadlines "
+          f"{t['missed_deadlines']}")
     for name, v in summary["bridge_timing_ms"].items():
         if v["p50"] is not None:   # a prefetched poll has no round trip of its own
             print(f"daemon_{name}: p50 {v['p50']:.3f} p99 {v['p99']:.3f} max {v['max']:.3f} ms")

@@ -206,8 +206,8 @@ class Daemon:
                     self._sense_ahead(clock.now())
                 self._wait(deadline)
                 started = clock.now()
-                if at_tick is not None:
-                    at_tick()
+                if at_tick is not None:   # the bridge times its commands from the deadline
+                    at_tick(max(0.0, started - deadline))
                 c0 = time.perf_counter_ns()
                 self.tick(started)
             except KeyboardInterrupt:  # Ctrl-C: leave the robot damped, not holding its last command

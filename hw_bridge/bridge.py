@@ -103,8 +103,8 @@ class CanBridge:
         self.exchange_s: list[float] = []      # read(): from the poll's first frame to the last reply
         self.command_latency_s: list[float] = []  # the tick's start (at_tick() or read()) to its last command frame
         self.state_age_s: list[float] = []     # from the poll read() used to the last command frame sent
-        self._read_at: float | None = None     # read() called (the tick's start unless at_tick() follows)
-        self._tick_at: float | None = None     # at_tick(), when the state was read ahead of the tick
+        self._read_at: float | None = None     # read() called
+        self._tick_at: float | None = None     # the tick's deadline, from at_tick() (without a daemon: None)
         self._polled: tuple[float, float] | None = None   # a poll sent ahead of read() (prefetch): first, last frame
         self._poll_at: float | None = None     # the poll the current tick's state came from (its first frame)
         self.poll_lead_s = config.poll_lead_s  # how long before the tick the daemon calls prefetch() (0: never)
@@ -186,7 +186,6 @@ class CanBridge:
     # -- I/O -------------------------------------------------------------------------------
     def read(self) -> SensorFrame:
         self._read_at = self._clock()
-        self._tick_at = None
         if not self._opened:
             raise BridgeError("can bridge: read() before open()")
         faults = self._exchange()
@@ -256,11 +255,11 @@ class CanBridge:
                 self.bus.receive(min(self._clock() + wait_s, self._polled[1] + self.config.reply_timeout_s),
                                  self.joint_names)
 
-    def at_tick(self) -> None:
-        """The daemon's tick starts now: `tick_to_last_command` counts from here when read() came before it (the
-        daemon reads and estimates ahead of the tick after a prefetch)."""
-        if self._read_at is not None:
-            self._tick_at = self._clock()
+    def at_tick(self, late_s: float = 0.0) -> None:
+        """The daemon's tick starts now, `late_s` after its deadline: `tick_to_last_command` counts from that
+        deadline, whether read() comes after this call or came before it (sensed ahead of the tick). Without it,
+        from read()."""
+        self._tick_at = self._clock() - late_s
 
     def reset_faults(self) -> bool:
         """The operator's reset: clears the latched fault if every motor answered on the last read."""

@@ -189,9 +189,10 @@ def test_with_a_poll_lead_each_tick_finds_its_state_read_and_estimated_before_it
         for (_, read_t), (_, tick_t) in zip(log[0::4], log[2::4], strict=True):
             assert 0 < tick_t - read_t < PERIOD
         timing = bridge.timing_samples()
-        # the state's age runs from the poll, the lead before the tick; the tick's own latency from the tick
-        assert all(age - tick > 0.001 for age, tick in zip(timing["poll_to_last_command"][-20:],
-                                                            timing["tick_to_last_command"][-20:], strict=True))
+        # the state's age runs from the poll, the lead before the deadline; the tick's latency from the deadline
+        # (a run's first tick is due at once: no lead before it)
+        assert all(age - tick > 0.001 for age, tick in zip(timing["poll_to_last_command"][-19:],
+                                                            timing["tick_to_last_command"][-19:], strict=True))
         assert r.trips() == [] and r.daemon.mode == "stand"
     finally:
         r.close()
