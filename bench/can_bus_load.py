@@ -176,6 +176,9 @@ def _daemon_walk(cfg_path: Path, duration_s: float, report_path: Path, poll_lead
           f"SCHED_FIFO {summary['realtime_scheduling']}, tick compute p50 {t['compute_ms']['p50']:.3f} / p99 "
           f"{t['compute_ms']['p99']:.3f} ms, period error p99 {t['period_error_ms']['p99']:.3f} ms, missed deadlines "
           f"{t['missed_deadlines']}")
+    trips = [e for e in summary["events"] if e["kind"] == "trip"]
+    print(f"daemon final mode {summary['final_mode']}; trips {len(trips)}"
+          + "".join(f"; at {e['t']:.2f} s {e['rule']}: {e['detail']}" for e in trips))
     for name, v in summary["bridge_timing_ms"].items():
         if v["p50"] is not None:   # a prefetched poll has no round trip of its own
             print(f"daemon_{name}: p50 {v['p50']:.3f} p99 {v['p99']:.3f} max {v['max']:.3f} ms")

@@ -91,6 +91,10 @@ class CanBridge:
         self._misses = np.zeros(n, dtype=int)
         self._outstanding = np.zeros(n, dtype=int)   # frames sent minus replies received, per motor
         self._gave_up_at = np.full(n, -math.inf)      # when a frame's reply was last given up for lost
+        # misses before the last read that a reply answered (-1: the last read was a miss), for voiding that answer
+        # when a surplus reply shows it was a late reply to an older frame
+        self._reset_from = np.full(n, -1, dtype=int)
+        self._late_before_poll = np.zeros(n, dtype=bool)   # a surplus reply came in between the last read and this poll
         self._frames: dict[str, bytes] = {}           # what read() repeats: the last command of each motor
         self._command_tick = -1
         self._reads = 0
@@ -336,6 +340,7 @@ class CanBridge:
         command); the clock at the poll's first and last frame."""
         self.bus.drain()
         self._take(self.bus.take_replies())
+        self._late_before_poll = self._outstanding < 0
         t_first = self._clock()
         return t_first, self._send(self._frames) if self._frames else t_first
 
@@ -355,14 +360,27 @@ class CanBridge:
         faults = []
         now = self._clock()
         for i, j in enumerate(self.joint_names):
-            if replies[j]:
+            # Replies are in order but carry no sequence number: after a frame was given up, a reply one or two
+            # ticks late can pass for a later poll's answer. The surplus reply that follows gives it away: that
+            # answer was an older frame's, so the read it reset counts as a miss after all.
+            voided = self._late_before_poll[i] and self._reset_from[i] >= 0
+            if voided:
+                self._misses[i] = self._reset_from[i] + 1
+            if replies[j] and not voided:
+                self._reset_from[i] = self._misses[i]
                 self._misses[i] = 0
             else:
-                self._misses[i] += 1
+                self._reset_from[i] = -1
+                if not replies[j]:
+                    self._misses[i] += 1
+                    # every frame still unanswered is given up: a late reply to one is then a surplus, not an answer
+                    self._outstanding[i] = 0
+                    self._gave_up_at[i] = now
                 if self._misses[i] >= cfg.missed_replies:
                     age = now - self._last_reply[i]
+                    how = " (a late reply passed for a later poll's)" if voided else ""
                     faults.append(f"{self._name(j)}: no reply within the {cfg.reply_timeout_s * 1e3:.1f} ms reply "
-                                  f"timeout on {self._misses[i]} consecutive reads (last reply "
+                                  f"timeout on {self._misses[i]} consecutive reads{how} (last reply "
                                   f"{age * 1e3:.0f} ms ago)")
             if self._outstanding[i] < 0:
                 if now - self._gave_up_at[i] > LATE_REPLY_S:   # not the late reply of a frame given up for lost

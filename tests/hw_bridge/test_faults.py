@@ -72,8 +72,14 @@ def run(request):
 CASES = [
     # (fault, what the trip names, ticks from onset to the detection rule firing)
     (InjectedFault("drop", "FR_calf_joint", 0.0), "motor FR_calf_joint (bus leg_fr, id 3): no reply", 2),
-    # 50 ms: more than two ticks late. Between one and two ticks late (25-45 ms here) a late reply lands in a later
-    # poll's window and passes for its answer: MIT replies carry no sequence number (docs/hardware.md, Faults).
+    # 10 ms (the emulator's default) and 15 ms: just past the reply timeout, the poll's window is empty, and the late
+    # reply to the command after it passes for the next poll's answer; the surplus reply that follows voids it.
+    (InjectedFault("delay", "FL_thigh_joint", 0.0, param=10.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
+     2),
+    (InjectedFault("delay", "FL_thigh_joint", 0.0, param=15.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
+     3),
+    # 50 ms: more than two ticks late. About a whole tick late (20-25 ms here) every reply passes for the next
+    # frame's, one for one: MIT replies carry no sequence number (docs/hardware.md, Faults).
     (InjectedFault("delay", "FL_thigh_joint", 0.0, param=50.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
      2),
     (InjectedFault("corrupt", "RR_hip_joint", 0.0), "motor RR_hip_joint (bus leg_rr, id 1): no reply", 2),
@@ -84,7 +90,8 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize(("fault", "named", "rule_ticks"), CASES, ids=[c[0].kind for c in CASES])
+@pytest.mark.parametrize(("fault", "named", "rule_ticks"), CASES,
+                         ids=[c[0].kind + (f"_{c[0].param:g}ms" if c[0].kind == "delay" else "") for c in CASES])
 def test_an_injected_fault_damps_within_two_ticks_naming_the_motor(run, fault, named, rule_ticks):
     run.ticks(10)
     assert run.trips() == [] and run.daemon.mode == "stand", run.trips()   # (a loaded host can be slower than 10 ms)
