@@ -257,7 +257,7 @@ class CanBridge:
             self._polled = self._poll()
             if wait_s > 0:
                 self.bus.receive(min(self._clock() + wait_s, self._polled[1] + self.config.reply_timeout_s),
-                                 self.joint_names)
+                                 counts=self._owed())
 
     def at_tick(self, late_s: float = 0.0) -> None:
         """The daemon's tick starts now, `late_s` after its deadline: `tick_to_last_command` counts from that
@@ -289,6 +289,10 @@ class CanBridge:
             self._outstanding[self._index(j)] += 1
         self._sent_at = self.bus.send(frames)
         return self._sent_at
+
+    def _owed(self) -> dict[str, int]:
+        """Replies still owed per motor (frames sent minus replies taken), the poll's among them."""
+        return {j: max(1, int(n)) for j, n in zip(self.joint_names, self._outstanding, strict=True)}
 
     def _index(self, joint: str) -> int:
         return self.joint_names.index(joint)
@@ -352,7 +356,7 @@ class CanBridge:
         self._polled = None
         self._poll_at = t_first
         deadline = t_poll + cfg.reply_timeout_s
-        self.bus.receive(deadline, self.joint_names)
+        self.bus.receive(deadline, counts=self._owed())
         replies = self.bus.take_replies()
         self._take(replies)
         if not prefetched:   # a prefetched poll's replies waited for the tick: no round trip to see
@@ -366,12 +370,14 @@ class CanBridge:
             voided = self._late_before_poll[i] and self._reset_from[i] >= 0
             if voided:
                 self._misses[i] = self._reset_from[i] + 1
-            if replies[j] and not voided:
+            # in order, the poll's is the last reply owed: one still owed means the poll's is not in
+            answered = bool(replies[j]) and self._outstanding[i] <= 0
+            if answered and not voided:
                 self._reset_from[i] = self._misses[i]
                 self._misses[i] = 0
             else:
                 self._reset_from[i] = -1
-                if not replies[j]:
+                if not answered:
                     self._misses[i] += 1
                     # every frame still unanswered is given up: a late reply to one is then a surplus, not an answer
                     self._outstanding[i] = 0

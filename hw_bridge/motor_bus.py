@@ -167,9 +167,11 @@ class MotorBus:
         return self.clock()
 
     # -- receiving -------------------------------------------------------------------------
-    def receive(self, deadline: float, waiting: Iterable[str] = ()) -> None:
-        """Take frames until `deadline` on the clock or until every joint in `waiting` has a reply."""
-        waiting = {j for j in waiting if not self.replies[j]}
+    def receive(self, deadline: float, waiting: Iterable[str] = (), counts: Mapping[str, int] | None = None) -> None:
+        """Take frames until `deadline` on the clock or until every joint in `waiting` has a reply (or, by `counts`,
+        that many replies)."""
+        counts = dict.fromkeys(waiting, 1) if counts is None else counts
+        waiting = {j: n - len(self.replies[j]) for j, n in counts.items() if n > len(self.replies[j])}
         while True:
             got = self._poll_once(waiting)
             if not waiting:
@@ -182,7 +184,7 @@ class MotorBus:
 
     def drain(self) -> None:
         """Take whatever has arrived, without waiting."""
-        while self._poll_once(set()):
+        while self._poll_once({}):
             pass
 
     def take_replies(self) -> dict[str, list[Reply]]:
@@ -200,7 +202,7 @@ class MotorBus:
         else:
             time.sleep(min(POLL_SLEEP_S, remaining))
 
-    def _poll_once(self, waiting: set[str]) -> bool:
+    def _poll_once(self, waiting: dict[str, int]) -> bool:
         got = False
         for name, bus in self._buses.items():
             while True:
@@ -215,8 +217,10 @@ class MotorBus:
                     break
                 got = True
                 joint = self._handle(name, msg)
-                if joint:
-                    waiting.discard(joint)
+                if joint in waiting:
+                    waiting[joint] -= 1
+                    if waiting[joint] <= 0:
+                        del waiting[joint]
         return got
 
     def _handle(self, bus_name: str, msg) -> str:

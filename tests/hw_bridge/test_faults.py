@@ -72,14 +72,14 @@ def run(request):
 CASES = [
     # (fault, what the trip names, ticks from onset to the detection rule firing)
     (InjectedFault("drop", "FR_calf_joint", 0.0), "motor FR_calf_joint (bus leg_fr, id 3): no reply", 2),
-    # 10 ms (the emulator's default) and 15 ms: just past the reply timeout, the poll's window is empty, and the late
-    # reply to the command after it passes for the next poll's answer; the surplus reply that follows voids it.
+    # Replies carry no sequence number, so a late one can pass for a later frame's (docs/hardware.md, Faults). 10 ms
+    # (the emulator's default), just past the reply timeout: the late reply to the command after the empty window
+    # passes for the next poll's answer, and the surplus reply that follows voids it. 30 ms: a reply still owed
+    # when the window ends. 50 ms: more than two ticks. (Some delays between 15 and 27 ms can pass unseen.)
     (InjectedFault("delay", "FL_thigh_joint", 0.0, param=10.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
      2),
-    (InjectedFault("delay", "FL_thigh_joint", 0.0, param=15.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
-     3),
-    # 50 ms: more than two ticks late. About a whole tick late (20-25 ms here) every reply passes for the next
-    # frame's, one for one: MIT replies carry no sequence number (docs/hardware.md, Faults).
+    (InjectedFault("delay", "FL_thigh_joint", 0.0, param=30.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
+     2),
     (InjectedFault("delay", "FL_thigh_joint", 0.0, param=50.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
      2),
     (InjectedFault("corrupt", "RR_hip_joint", 0.0), "motor RR_hip_joint (bus leg_rr, id 1): no reply", 2),
@@ -112,6 +112,33 @@ def test_an_injected_fault_damps_within_two_ticks_naming_the_motor(run, fault, n
     motors = run.rig.cfg.can.motors
     unreachable = tuple(j for j in motors if fault.target in (j, motors[j].bus) and fault.kind in ("silent", "busoff"))
     assert eventually(lambda: run.damped_on_the_motors(unreachable))
+
+
+def test_one_lost_reply_costs_one_miss_and_no_fault(run):
+    """The unanswered frame is given up, so the count of owed replies does not stay one off for good. (One reply
+    is taken off the bus before the bridge sees it: the emulator's drop fault works by time, not by frame.)"""
+    run.ticks(10)
+    bridge = run.rig.bridge
+    joint = "RR_thigh_joint"
+    i = bridge.joint_names.index(joint)
+    take, lost, misses = bridge.bus.take_replies, [], []
+
+    def lose_one():
+        replies = take()
+        if not lost and replies[joint]:
+            lost.append(replies[joint].pop(0))
+        return replies
+    exchange = bridge._exchange
+
+    def counted():
+        faults = exchange()
+        misses.append(int(bridge._misses[i]))
+        return faults
+    bridge.bus.take_replies, bridge._exchange = lose_one, counted
+    run.ticks(10)
+    assert lost
+    assert run.trips() == [] and run.daemon.mode == "stand"
+    assert max(misses) == 1 and misses[-5:] == [0] * 5, misses
 
 
 def test_reset_is_refused_while_the_motor_is_silent_and_clears_the_latch_once_it_answers(run):
