@@ -58,13 +58,12 @@ PREFETCH_MARGIN_S = 0.0005
 
 @dataclass(frozen=True, slots=True)
 class Sensed:
-    """A tick's sensing: the bridge's frame (None: no frame, so damp), its joint state in robot order, the
-    simulator's ground truth (if any) and the estimate."""
+    """A tick's sensing: the bridge's frame (None: no frame, so damp), its joint positions and velocities in robot
+    order, the simulator's ground truth (if any) and the estimate."""
 
     frame: SensorFrame | None
     q: np.ndarray | None = None
     dq: np.ndarray | None = None
-    tau: np.ndarray | None = None
     truth: GroundTruth | None = None
     estimate: StateEstimate | None = None
 
@@ -311,7 +310,7 @@ class Daemon:
             trip = shadow.check_motion(estimate, q, tau, joint_limits=True)
             if trip is not None:
                 self.shadow_trip = (t, trip)
-        return Sensed(frame, q, dq, tau, truth, estimate)
+        return Sensed(frame, q, dq, truth, estimate)
 
     def _read(self, t: float) -> SensorFrame | None:
         try:

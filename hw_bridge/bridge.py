@@ -393,9 +393,6 @@ class CanBridge:
                     faults.append(f"{self._name(j)}: {-self._outstanding[i]} more replies than frames sent "
                                   "(a duplicated reply: two motors with one id?)")
                 self._outstanding[i] = 0
-            if self._outstanding[i] > 2:   # older frames' replies are lost, not pending
-                self._outstanding[i] = 2
-                self._gave_up_at[i] = now
         for a in self.bus.take_anomalies():
             if a.kind == "malformed":
                 continue   # counted and dropped; the motor's missing reply is what trips, if it persists

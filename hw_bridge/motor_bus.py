@@ -170,11 +170,11 @@ class MotorBus:
     def receive(self, deadline: float, waiting: Iterable[str] = (), counts: Mapping[str, int] | None = None) -> None:
         """Take frames until `deadline` on the clock or until every joint in `waiting` has a reply (or, by `counts`,
         that many replies)."""
-        counts = dict.fromkeys(waiting, 1) if counts is None else counts
-        waiting = {j: n - len(self.replies[j]) for j, n in counts.items() if n > len(self.replies[j])}
+        wanted = dict.fromkeys(waiting, 1) if counts is None else counts
+        owed = {j: n - len(self.replies[j]) for j, n in wanted.items() if n > len(self.replies[j])}
         while True:
-            got = self._poll_once(waiting)
-            if not waiting:
+            got = self._poll_once(owed)
+            if not owed:
                 return
             remaining = deadline - self.clock()
             if remaining <= 0:

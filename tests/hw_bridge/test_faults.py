@@ -61,7 +61,7 @@ class Run:
         self.transport.close()
 
 
-@pytest.fixture(params=[0.0, 0.003], ids=["poll_at_tick", "poll_ahead"])
+@pytest.fixture(params=[0.0, 0.0045], ids=["poll_at_tick", "poll_ahead"])
 def run(request):
     """Both ways the daemon polls: in the tick's read(), and ahead of the tick (`poll_lead_s`, a1_hw.toml's)."""
     r = Run(poll_lead_s=request.param)
@@ -204,7 +204,7 @@ def test_ctrl_c_in_the_daemon_damps_and_close_exits_motor_mode(run):
 
 
 def test_with_a_poll_lead_each_tick_finds_its_state_read_and_estimated_before_it_starts():
-    r = Run(poll_lead_s=0.003)
+    r = Run(poll_lead_s=0.0045)
     try:
         clock, bridge, est = r.daemon.stack.clock, r.rig.bridge, r.daemon.stack.estimator
         log: list[tuple[str, float]] = []
@@ -233,7 +233,7 @@ def test_with_a_poll_lead_each_tick_finds_its_state_read_and_estimated_before_it
 
 
 def test_a_failure_while_sensing_ahead_of_the_tick_damps_in_that_tick():
-    r = Run(poll_lead_s=0.003)
+    r = Run(poll_lead_s=0.0045)
     try:
         r.ticks(10)
         est = r.daemon.stack.estimator
