@@ -25,11 +25,11 @@ import pinocchio as pin
 from filterpy.kalman import KalmanFilter
 from scipy.linalg.lapack import dgesv, dposv
 
-# This runs every control tick on 3-vectors and 3x3 blocks, where numpy's cost is its per-call overhead, not
-# arithmetic: small products use ndarray.dot (half the cost of @ here) and short vector arithmetic runs on
-# Python floats.
+from estimator import kernels
 
-GRAVITY_Z = -9.81  # m/s^2, world z up
+# This runs every control tick on 3-vectors and 3x3 blocks, where numpy's cost is its per-call overhead, not
+# arithmetic: the loops around filterpy's predict and update run compiled (estimator/kernels.py).
+
 N_X = 15
 TH, V, P, BG, BA = (slice(3 * i, 3 * i + 3) for i in range(5))
 
@@ -63,53 +63,28 @@ class FilterNoise:
                 raise ValueError(f"estimator noise {name}: expected > 0, got {getattr(self, name)}")
 
 
-def skew(v: np.ndarray) -> np.ndarray:
-    """skew(v) @ u = v x u; Pinocchio's costs a seventh of building the matrix in numpy."""
-    return pin.skew(v)
-
-
-# skew(r) for a batch of vectors in one product: skew(r)[i, j] = -eps[i, j, k] r[k]
-_EPS = np.zeros((3, 3, 3))
-_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
-_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
-_SKEW_OF = -_EPS.transpose(2, 0, 1).reshape(3, 9)
-
-
 def all_finite(*arrays: np.ndarray) -> bool:
-    """No NaN or infinity in any of these small arrays: either spoils their sum, taken on Python floats (which
-    costs less than numpy's reduce for a few values)."""
-    total = 0.0
-    for a in arrays:
-        total += sum(a.ravel().tolist())
-    return math.isfinite(total)
+    """No NaN or infinity in any of these 1-D float arrays."""
+    return all(kernels.finite(a) for a in arrays)
 
 
-def quat_to_matrix(q_wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = q_wxyz.tolist()
-    return pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
+quat_to_matrix = kernels.quat_to_matrix   # (w, x, y, z), normalised first
 
 
 @dataclass(slots=True)
 class Measurement:
     """Fixed slots of three rows each: one per foot, then the attitude. `offered` says which hold data.
 
-    `r` is fixed once the buffer is built: what is derived from it (`r_rows`, `upper`, `selections`) is kept."""
+    `r` is fixed once the buffer is built: the `selections` derived from it are kept."""
 
     residual: np.ndarray   # (slots, 3)
     h: np.ndarray          # (slots, 3, 15)
     r: np.ndarray          # (slots, 3) diagonal of the noise covariance
     dims: np.ndarray       # (slots,) informative rows (the attitude without yaw has two)
     offered: np.ndarray    # (slots,) bool
-    r_rows: list = field(init=False)       # r as Python floats
-    upper: np.ndarray = field(init=False)  # (slots, 6) flat indices of each slot's upper triangle in H P H^T
     selections: dict = field(init=False)   # accepted slots (tuple of bool) -> (row indices, R)
 
     def __post_init__(self) -> None:
-        self.r_rows = self.r.tolist()
-        k = 3 * len(self.r)
-        first = 3 * np.arange(len(self.r))[:, None]
-        row, col = np.triu_indices(3)
-        self.upper = (first + row) * k + first + col
         self.selections = {}
 
     def select(self, accept: tuple[bool, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -186,29 +161,14 @@ class LegOdometryEKF:
     # -- propagation -----------------------------------------------------------------------
     def propagate(self, gyro: np.ndarray, accel: np.ndarray, dt: float) -> None:
         """Strapdown integration of one IMU sample held over `dt`."""
-        (gx, gy, gz), (bx, by, bz) = gyro.tolist(), self.gyro_bias.tolist()
-        (ax, ay, az), (cx, cy, cz) = accel.tolist(), self.accel_bias.tolist()
-        ax, ay, az = ax - cx, ay - cy, az - cz  # specific force, base frame
-        rot = self.rot
-        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = rot.tolist()
-        wx = r00 * ax + r01 * ay + r02 * az  # acceleration, world frame
-        wy = r10 * ax + r11 * ay + r12 * az
-        wz = r20 * ax + r21 * ay + r22 * az + GRAVITY_Z
-        (vx, vy, vz), (px, py, pz) = self.vel.tolist(), self.pos.tolist()
-        half_dt2 = 0.5 * dt * dt
-        self.pos = np.array([px + vx * dt + half_dt2 * wx, py + vy * dt + half_dt2 * wy, pz + vz * dt + half_dt2 * wz])
-        self.vel = np.array([vx + wx * dt, vy + wy * dt, vz + wz * dt])
-        step = pin.exp3(np.array([(gx - bx) * dt, (gy - by) * dt, (gz - bz) * dt]))
-        self.rot = rot.dot(step)
         f = self._f
         if dt != self._dt:  # the dt entries of F and Q only change with dt, the same from one tick to the next
             f[0, 9] = f[1, 10] = f[2, 11] = -dt
             f[6, 3] = f[7, 4] = f[8, 5] = dt
             self._q = self._q_rate * dt  # filterpy reads Q and never writes it, so it is kept for the next step
             self._dt = dt
-        f[TH, TH] = step.T
-        f[V, TH] = rot.dot(skew(np.array([-dt * ax, -dt * ay, -dt * az])))
-        f[V, BA] = rot * -dt
+        self.rot, self.vel, self.pos = kernels.strapdown(self.rot, self.vel, self.pos, gyro, self.gyro_bias, accel,
+                                                         self.accel_bias, dt, f)
         self.kf.predict(F=f, Q=self._q)
 
     # -- measurements ----------------------------------------------------------------------
@@ -216,18 +176,9 @@ class LegOdometryEKF:
                   stance: np.ndarray) -> None:
         """Feet at base-frame `foot_pos` (n, 3), moving at `foot_vel` = J q̇ relative to the base; the
         `stance` ones are offered."""
-        n = len(foot_pos)
-        rot_t = self.rot.T
-        v_body = self.vel.dot(self.rot)  # R^T v
-        omega = gyro - self.gyro_bias
         # z - h = -(J q̇ + w_m x r) - (R^T v + r x b_g) = -(J q̇ + (w_m - b_g) x r + R^T v)
-        # r skew(w) = -(w x r) row by row: the same sum without the final negation
-        np.subtract(foot_pos.dot(skew(omega)) - foot_vel, v_body, out=m.residual[:n])
-        h = m.h
-        h[:n, :, TH] = skew(v_body)
-        h[:n, :, V] = rot_t
-        h[:n, :, BG] = foot_pos.dot(_SKEW_OF).reshape(n, 3, 3)
-        m.offered[:n] = stance
+        kernels.fill_legs(foot_pos, foot_vel, self.rot, self.vel, gyro - self.gyro_bias, m.residual, m.h)
+        m.offered[:len(foot_pos)] = stance
 
     def fill_attitude(self, m: Measurement, rot_measured: np.ndarray | None) -> None:
         """The IMU's orientation output (base frame), or None when it is missing or refused."""
@@ -236,58 +187,30 @@ class LegOdometryEKF:
         if use:
             m.residual[-1] = pin.log3(self.rot.T.dot(rot_measured))
 
-    def block_nis(self, m: Measurement) -> list[float]:
+    def block_nis(self, m: Measurement) -> np.ndarray:
         """Normalised innovation squared of each slot against the current prior, one per slot (NaN for a slot
-        not offered)."""
-        h = m.h.reshape(-1, N_X)
-        # every row against every other in two BLAS products, which cost less than the batched per-slot ones;
-        # the slots' diagonal blocks are taken out of it
-        hph = h.dot(self.kf.P).dot(h.T).take(m.upper).tolist()
-        # y^T S^-1 y = y^T adj(S) y / det(S) with S symmetric, on Python floats: for five 3x3 blocks this
-        # costs less than one batched np.linalg.solve, and the gate reads the values as Python floats anyway.
-        nis = []
-        for offered, (a, b, c, e, f, i), (ra, re, ri), (x, y, z) in zip(m.offered.tolist(), hph, m.r_rows,
-                                                                        m.residual.tolist(), strict=True):
-            if not offered:
-                nis.append(math.nan)
-                continue
-            a, e, i = a + ra, e + re, i + ri
-            c00, c01, c02 = e * i - f * f, c * f - b * i, b * f - c * e  # the cofactors (= adj(S))
-            c11, c12, c22 = a * i - c * c, b * c - a * f, a * e - b * b
-            det = a * c00 + b * c01 + c * c02
-            if det == 0.0:
-                raise np.linalg.LinAlgError("Singular matrix")
-            quad = x * x * c00 + y * y * c11 + z * z * c22 + 2.0 * (x * y * c01 + x * z * c02 + y * z * c12)
-            nis.append(quad / det)
+        not offered, infinity for one whose innovation covariance is singular)."""
+        nis = np.empty(len(m.offered))
+        kernels.block_nis(m.h, self.kf.P, m.r, m.residual, m.offered, nis)
         return nis
 
-    def update(self, m: Measurement, accept) -> None:
+    def update(self, m: Measurement, accept: np.ndarray) -> None:
         """One joint update with the accepted slots (a bool per slot)."""
-        accept = tuple(accept)
-        selected = m.selections.get(accept)
+        key = tuple(accept.tolist())
+        selected = m.selections.get(key)
         if selected is None:
-            selected = m.selections[accept] = m.select(accept)
+            selected = m.selections[key] = m.select(key)
         rows, r = selected
         kf = self.kf
         kf.dim_z = len(rows)
         # The error state is zero before the update: the residual is the innovation y = z - H x.
         kf.update(m.residual.ravel()[rows], R=r, H=m.h.reshape(-1, N_X).take(rows, axis=0))  # take: half of [rows]
-        self._inject()
-
-    def _inject(self) -> None:
-        dx = self.kf.x
-        self.rot = self.rot.dot(pin.exp3(dx[TH]))
-        self.vel = self.vel + dx[V]
-        self.pos = self.pos + dx[P]
-        self.gyro_bias = self.gyro_bias + dx[BG]
-        self.accel_bias = self.accel_bias + dx[BA]
-        self.kf.x = np.zeros(N_X)
-        self.kf.P = 0.5 * (self.kf.P + self.kf.P.T)
+        self.rot, self.vel, self.pos, self.gyro_bias, self.accel_bias = kernels.inject(
+            self.rot, self.vel, self.pos, self.gyro_bias, self.accel_bias, kf.x, kf.P)
 
     def finite(self) -> bool:
-        return math.isfinite(np.add.reduce(self.kf.P, None)) and all_finite(
-            self.rot, self.vel, self.pos, self.gyro_bias, self.accel_bias)
+        return kernels.state_finite(self.kf.P, self.rot, self.vel, self.pos, self.gyro_bias, self.accel_bias)
 
     @property
     def velocity_std(self) -> np.ndarray:
-        return np.sqrt(np.maximum(self.kf.P.diagonal()[V], 0.0))
+        return kernels.velocity_std(self.kf.P)

@@ -16,6 +16,7 @@ import numpy as np
 from bus import quaternion
 from bus.joint_order import JointOrder
 from bus.messages import SensorFrame, StateEstimate
+from estimator import kernels
 from estimator.contact import ContactConfig, ContactDetector, foot_forces
 from estimator.ekf import FilterNoise, LegOdometryEKF, all_finite, quat_to_matrix
 from estimator.kinematics import LegKinematics
@@ -60,7 +61,7 @@ class LegOdometryEstimator:
         self._imu_rot = None if np.allclose(kinematics.imu_rotation, np.eye(3)) else kinematics.imu_rotation
         self._meas = self.filter.measurement_buffer(len(kinematics.foot_names))
         self._n_feet = len(kinematics.foot_names)
-        self._dims = self._meas.dims.tolist()
+        self._accept = np.zeros(len(self._meas.offered), dtype=bool)   # the slots the update takes, refilled
         self.rejected = 0
         self.reset()
 
@@ -78,19 +79,23 @@ class LegOdometryEstimator:
     # -- one tick --------------------------------------------------------------------------
     def update(self, frame: SensorFrame) -> StateEstimate:
         order = self._order.indices(frame.joint_names)
-        q, dq, tau = frame.q[order], frame.dq[order], frame.tau[order]
-        gyro_ok = all_finite(frame.gyro, frame.accel)
+        f64 = np.float64   # asarray: a no-op on the float64 arrays frames carry, a copy of anything else
+        q, dq, tau = (np.asarray(frame.q, f64)[order], np.asarray(frame.dq, f64)[order],
+                      np.asarray(frame.tau, f64)[order])
+        gyro, accel, quat = (np.asarray(frame.gyro, f64), np.asarray(frame.accel, f64),
+                             np.asarray(frame.imu_quat, f64))
+        gyro_ok = all_finite(gyro, accel)
         joints_ok = all_finite(q, dq, tau)
-        w, x, y, z = frame.imu_quat.tolist()
+        w, x, y, z = quat.tolist()
         quat_ok = math.isfinite(w + x + y + z) and w * w + x * x + y * y + z * z > 0.25
         self.rejected += (not gyro_ok) + (not joints_ok) + (not quat_ok)
         r_bi = self._imu_rot
         if gyro_ok:  # the last good sample is held over a refused one
-            self._gyro = frame.gyro if r_bi is None else r_bi @ frame.gyro
-            self._accel = frame.accel if r_bi is None else r_bi @ frame.accel
+            self._gyro = gyro if r_bi is None else r_bi @ gyro
+            self._accel = accel if r_bi is None else r_bi @ accel
         imu_rot = None
         if quat_ok:
-            imu_rot = quat_to_matrix(frame.imu_quat) if r_bi is None else quat_to_matrix(frame.imu_quat) @ r_bi.T
+            imu_rot = quat_to_matrix(quat) if r_bi is None else quat_to_matrix(quat) @ r_bi.T
         gated = 0
         if self._last_t is None:
             self._initialise(frame.t, imu_rot, q, dq, joints_ok)
@@ -127,24 +132,10 @@ class LegOdometryEstimator:
         else:
             m.offered[:n_feet] = False
         ekf.fill_attitude(m, imu_rot)
-        # The gate's bookkeeping on a handful of slots runs on Python lists: numpy costs ~1 us a call here.
         nis = ekf.block_nis(m)
-        offered = m.offered.tolist()
-        gate = health.gate_nis
-        accept = [o and v <= gate for o, v in zip(offered, nis, strict=True)]
-        stance = offered[:n_feet]
-        n_legs = stance.count(True)
-        if n_legs >= 3:
-            # Three or more standing feet outvote one that slips: its velocity disagrees with theirs, even while
-            # it still lies inside the prior's gate.
-            self._agree(m.residual[:n_feet].tolist(), stance, accept)
-        dims, self._last_nis = 0, 0.0
-        for a, d, v in zip(accept, self._dims, nis, strict=True):
-            if a:
-                dims += d
-                self._last_nis += v
-        gated = offered.count(True) - accept.count(True)
-        legs_used = accept[:n_feet].count(True)
+        accept = self._accept
+        dims, self._last_nis, gated, n_legs, legs_used = kernels.gate(
+            m.offered, nis, m.dims, m.residual, n_feet, health.gate_nis, health.agreement_mps, accept)
         if dims:
             ekf.update(m, accept)
         if not ekf.finite():  # never let one bad step poison every later one
@@ -162,22 +153,6 @@ class LegOdometryEstimator:
         elif legs_used:
             self._all_gated_s = 0.0
         return gated
-
-    def _agree(self, residual: list[list[float]], stance: list[bool], accept: list[bool]) -> None:
-        """Refuse (in `accept`) each foot farther than `agreement_mps` from the standing feet's median velocity."""
-        xs, ys, zs = zip(*[r for r, standing in zip(residual, stance, strict=True) if standing], strict=True)
-        if math.isfinite(sum(xs) + sum(ys) + sum(zs)):
-            xs, ys, zs = sorted(xs), sorted(ys), sorted(zs)
-        else:  # np.sort's place for NaN (last), which Python's sort has not
-            xs, ys, zs = np.sort(np.array([xs, ys, zs]), axis=1).tolist()
-        k = len(xs)
-        lo, hi = (k - 1) // 2, k // 2
-        mx, my, mz = 0.5 * (xs[lo] + xs[hi]), 0.5 * (ys[lo] + ys[hi]), 0.5 * (zs[lo] + zs[hi])
-        limit = self.config.health.agreement_mps**2
-        for i, (x, y, z) in enumerate(residual):
-            if accept[i]:
-                dx, dy, dz = x - mx, y - my, z - mz
-                accept[i] = dx * dx + dy * dy + dz * dz <= limit
 
     def diagnosis(self) -> str:
         """Why the estimate is unhealthy ("" when it is healthy)."""
