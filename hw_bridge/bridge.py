@@ -24,6 +24,7 @@ import logging
 import math
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
@@ -90,6 +91,10 @@ class CanBridge:
         self._last_reply = np.full(n, -math.inf)
         self._misses = np.zeros(n, dtype=int)
         self._outstanding = np.zeros(n, dtype=int)   # frames sent minus replies received, per motor
+        # when each frame still unanswered was sent, oldest first: replies come in order, so a reply answers the
+        # oldest, and one more than `reply_timeout_s` after it is late, whenever the host reads it
+        self._unanswered: list[deque[float]] = [deque() for _ in range(n)]
+        self._late_s = np.zeros(n)   # the latest reply's lateness since the last read (0: none late)
         self._gave_up_at = np.full(n, -math.inf)      # when a frame's reply was last given up for lost
         # misses before the last read that a reply answered (-1: the last read was a miss), for voiding that answer
         # when a surplus reply shows it was a late reply to an older frame
@@ -145,6 +150,7 @@ class CanBridge:
         replies = self.bus.take_replies()
         silent = [self._name(j) for j in self.joint_names if not replies[j]]
         self._take(replies)
+        self._late_s[:] = 0.0   # a slow first answer is not yet a fault (STARTUP_REPLY_S)
         if silent:
             self._send({j: EXIT_MOTOR_MODE for j in self.joint_names})
             raise BridgeError(f"CAN activate refused: no answer to enter motor mode from {silent}; "
@@ -285,10 +291,17 @@ class CanBridge:
         return self._dir * self._p / self._gear + self._offset
 
     def _send(self, frames: dict[str, bytes]) -> float:
-        for j in frames:
-            self._outstanding[self._index(j)] += 1
         self._sent_at = self.bus.send(frames)
+        for j in frames:
+            i = self._index(j)
+            self._outstanding[i] += 1
+            self._unanswered[i].append(self._sent_at)
         return self._sent_at
+
+    def _give_up(self, i: int) -> None:
+        """Every frame of motor i still unanswered is given up for lost."""
+        self._outstanding[i] = 0
+        self._unanswered[i].clear()
 
     def _owed(self) -> dict[str, int]:
         """Replies still owed per motor (frames sent minus replies taken), the poll's among them."""
@@ -298,11 +311,18 @@ class CanBridge:
         return self.joint_names.index(joint)
 
     def _take(self, replies: dict[str, list[Reply]]) -> None:
+        timeout = self.config.reply_timeout_s
         for i, j in enumerate(self.joint_names):
             if replies[j]:
                 r = replies[j][-1]
                 self._p[i], self._v[i], self._t[i], self._last_reply[i] = r.p, r.v, r.t, r.rx_time
                 self._outstanding[i] -= len(replies[j])
+                sent = self._unanswered[i]
+                for r in replies[j]:
+                    if sent:
+                        late = r.rx_time - sent.popleft()
+                        if late > timeout:
+                            self._late_s[i] = late
 
     def _probe(self) -> list[str]:
         """Ask every motor for its state with exit-motor-mode frames (a no-op in rest mode)."""
@@ -328,7 +348,8 @@ class CanBridge:
             elif not lo <= q[i] <= hi:
                 problems.append(f"{self._name(j)}: at {q[i]:+.3f} rad, expected within [{lo:+.3f}, {hi:+.3f}] rad "
                                 "(check its zero_offset_rad and direction, or move the joint)")
-        self._outstanding[:] = 0
+        for i in range(len(self.joint_names)):
+            self._give_up(i)
         return problems
 
     def _wait_for_imu(self) -> list[str]:
@@ -370,8 +391,11 @@ class CanBridge:
             voided = self._late_before_poll[i] and self._reset_from[i] >= 0
             if voided:
                 self._misses[i] = self._reset_from[i] + 1
-            # in order, the poll's is the last reply owed: one still owed means the poll's is not in
-            answered = bool(replies[j]) and self._outstanding[i] <= 0
+            # in order, the poll's is the last reply owed: one still owed means the poll's is not in; and every
+            # reply since the last read must have come within the timeout of its frame (the command's too)
+            late = self._late_s[i]
+            self._late_s[i] = 0.0
+            answered = bool(replies[j]) and self._outstanding[i] <= 0 and not late
             if answered and not voided:
                 self._reset_from[i] = self._misses[i]
                 self._misses[i] = 0
@@ -380,11 +404,13 @@ class CanBridge:
                 if not answered:
                     self._misses[i] += 1
                     # every frame still unanswered is given up: a late reply to one is then a surplus, not an answer
-                    self._outstanding[i] = 0
+                    self._give_up(i)
                     self._gave_up_at[i] = now
                 if self._misses[i] >= cfg.missed_replies:
                     age = now - self._last_reply[i]
                     how = " (a late reply passed for a later poll's)" if voided else ""
+                    if late:
+                        how += f" (a reply came {late * 1e3:.1f} ms after its frame)"
                     faults.append(f"{self._name(j)}: no reply within the {cfg.reply_timeout_s * 1e3:.1f} ms reply "
                                   f"timeout on {self._misses[i]} consecutive reads{how} (last reply "
                                   f"{age * 1e3:.0f} ms ago)")

@@ -73,7 +73,8 @@ def open_can_bus(name: str, b: CanBusConfig):
 
 @dataclass(slots=True)
 class Reply:
-    """A motor's reply, in its own units (rad, rad/s, N·m at its shaft), stamped on the host's clock."""
+    """A motor's reply, in its own units (rad, rad/s, N·m at its shaft); `rx_time`: when it arrived (the
+    interface's receive stamp), on the host's clock."""
 
     p: float
     v: float
@@ -122,6 +123,7 @@ class MotorBus:
         self.counters = {b: BusCounters() for b in self.config.buses}
         self.replies = {j: [] for j in self.joints}
         self._fds: dict[int, str] | None = None
+        self._wall_offset = 0.0   # time.time() - clock(), refreshed on every poll of the buses
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self) -> None:
@@ -204,6 +206,7 @@ class MotorBus:
 
     def _poll_once(self, waiting: dict[str, int]) -> bool:
         got = False
+        self._wall_offset = time.time() - self.clock()   # interfaces stamp frames on the wall clock
         for name, bus in self._buses.items():
             while True:
                 try:
@@ -262,5 +265,14 @@ class MotorBus:
             self.anomalies.append(Anomaly(bus_name, "malformed", str(exc), joint))
             return ""
         c.replies += 1
-        self.replies[joint].append(Reply(p, v, t, self.clock()))
+        self.replies[joint].append(Reply(p, v, t, self._rx_time(msg)))
         return joint
+
+    def _rx_time(self, msg) -> float:
+        """When the frame arrived, on this bus's clock: the interface's receive stamp (socketcan, udp_multicast: the
+        kernel's; virtual: the sender's), so that a reply the host reads late is not taken for a late reply. A
+        stamp that is not a wall-clock time of the last second (some adapters count from their own start) gives
+        way to the time it was read."""
+        now = self.clock()
+        t = msg.timestamp - self._wall_offset
+        return t if now - 1.0 <= t <= now else now

@@ -72,10 +72,9 @@ def run(request):
 CASES = [
     # (fault, what the trip names, ticks from onset to the detection rule firing)
     (InjectedFault("drop", "FR_calf_joint", 0.0), "motor FR_calf_joint (bus leg_fr, id 3): no reply", 2),
-    # Replies carry no sequence number, so a late one can pass for a later frame's (docs/hardware.md, Faults). 10 ms
-    # (the emulator's default), just past the reply timeout: the late reply to the command after the empty window
-    # passes for the next poll's answer, and the surplus reply that follows voids it. 30 ms: a reply still owed
-    # when the window ends. 50 ms: more than two ticks. (Some delays between 15 and 27 ms can pass unseen.)
+    # Replies carry no sequence number; each must come within the timeout of its own frame (docs/hardware.md,
+    # Faults). 10 ms (the emulator's default): just past the reply timeout. 30 ms: a reply still owed when the
+    # window ends. 50 ms: more than two ticks. (tests/hw_bridge/test_late_replies.py sweeps delays on an exact clock.)
     (InjectedFault("delay", "FL_thigh_joint", 0.0, param=10.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
      2),
     (InjectedFault("delay", "FL_thigh_joint", 0.0, param=30.0), "motor FL_thigh_joint (bus leg_fl, id 2): no reply",
