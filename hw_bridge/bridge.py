@@ -8,7 +8,7 @@ firmware answers with its state from before it) and waits `reply_timeout_s` for 
 `write()` converts, caps and sends the new command; `close()` damps for `shutdown_damping_s`, then
 exits motor mode, and can be called twice.
 
-Faults (a motor missing or late on `missed_replies` consecutive reads, two replies to one frame,
+Faults (a motor missing or late on `missed_replies` consecutive ticks, two replies to one frame,
 a frame from an unexpected id, a bus error or bus-off, a stale IMU) are reported in the frame's
 `bridge_fault`, naming the motor and its bus, so the watchdog's `bridge_fault` rule damps and its
 trip event says which motor. The bridge latches the first fault too: it sends only damping until
@@ -402,7 +402,11 @@ class CanBridge:
             else:
                 self._reset_from[i] = -1
                 if not answered:
-                    self._misses[i] += 1
+                    # Each frame left unanswered is a tick's missing reply: the command's belongs to the last tick,
+                    # the poll's to this one. So a read that finds neither answered counts two, as one lost reply
+                    # cannot; else a delay of a tick begun between a poll and its command would be one miss, after
+                    # which every late reply is on time for the frame a tick younger.
+                    self._misses[i] += max(1, len(self._unanswered[i]))
                     # every frame still unanswered is given up: a late reply to one is then a surplus, not an answer
                     self._give_up(i)
                     self._gave_up_at[i] = now
@@ -412,7 +416,7 @@ class CanBridge:
                     if late:
                         how += f" (a reply came {late * 1e3:.1f} ms after its frame)"
                     faults.append(f"{self._name(j)}: no reply within the {cfg.reply_timeout_s * 1e3:.1f} ms reply "
-                                  f"timeout on {self._misses[i]} consecutive reads{how} (last reply "
+                                  f"timeout for {self._misses[i]} consecutive ticks{how} (last reply "
                                   f"{age * 1e3:.0f} ms ago)")
             if self._outstanding[i] < 0:
                 if now - self._gave_up_at[i] > LATE_REPLY_S:   # not the late reply of a frame given up for lost

@@ -3,10 +3,10 @@ bridge within a few ticks, whatever the delay, both ways the daemon polls, at a1
 reply does not. Each reply must come within the timeout of its own frame, the command's too, by the interface's
 receive stamp, so a late reply that lands in a later poll's window no longer passes for its answer.
 
-The one case left, documented in docs/hardware.md (Faults): with the poll ahead, a delay between a tick plus
-(the timeout less the poll-to-command gap) and a tick plus the timeout, starting between a poll and its command,
-can realign every reply with a frame one tick later, each within the timeout (MIT replies carry no sequence
-number)."""
+A read that finds both the command's reply and its poll's missing counts two misses (two ticks' replies): a delay
+of a tick plus less than the timeout, begun between a poll and its command, then trips too, where it used to cost
+one miss and then realign every late reply with the frame a tick younger, each within the timeout (MIT replies
+carry no sequence number)."""
 
 from __future__ import annotations
 
@@ -25,10 +25,13 @@ def lead(request):
 
 def _first_fault(run: TimedRun, delay_s: float, phase: float, n: int = 20) -> int | None:
     """Reads from the first whose poll is delayed to the first reporting the motor; the delay starts `phase` of a
-    period after 5 ms before a tick (0: before that tick's poll; 0.5: after its command)."""
+    period after 5 ms before a tick (0: before that tick's poll; 0.15 and 0.3: between the poll and the command
+    with the poll ahead and at the tick; 0.5: after the command)."""
     assert not any(run.ticks(10)), "a fault before the delay started"
-    run.bus.delays[MOTOR] = (run.tick_time(run.k) - 0.005 + phase * run.PERIOD, delay_s)
-    first_delayed = 0 if phase == 0.0 else 1
+    tick = run.tick_time(run.k)
+    onset = tick - 0.005 + phase * run.PERIOD
+    run.bus.delays[MOTOR] = (onset, delay_s)
+    first_delayed = 0 if onset <= tick - run.lead else 1   # this tick's poll delayed, or only its command
     for i, fault in enumerate(run.ticks(n)):
         if fault:
             assert f"motor {MOTOR} " in fault and "no reply within the 8.0 ms reply timeout" in fault, fault
@@ -37,11 +40,12 @@ def _first_fault(run: TimedRun, delay_s: float, phase: float, n: int = 20) -> in
 
 
 # 10 ms: just past the timeout; 15-17 ms: where the late reply to the command lands in the next poll's window
-# and each late reply could pass for the next frame's by counting alone; 20, 30 ms: a tick and more; 60 ms: three.
-@pytest.mark.parametrize("delay_ms", [10, 12, 14, 15, 16, 17, 20, 30, 40, 60])
-@pytest.mark.parametrize("phase", [0.0, 0.5])
+# and each late reply could pass for the next frame's by counting alone; 22-27 ms: a tick plus less than the
+# timeout; 30 ms and more: past it; 60 ms: three ticks.
+@pytest.mark.parametrize("delay_ms", [10, 12, 14, 15, 16, 17, 20, 22, 25, 27, 30, 40, 60])
+@pytest.mark.parametrize("phase", [0.0, 0.15, 0.3, 0.5])
 def test_replies_late_past_the_timeout_trip_within_four_reads(lead, delay_ms, phase):
-    """The rule is two consecutive reads with a reply missing or late; between 14 and 17 ms the command's late
+    """The rule is two consecutive ticks with a reply missing or late; between 14 and 17 ms the command's late
     reply comes near the timeout after the poll, so late and on-time reads can alternate before two meet."""
     run = TimedRun(lead, TIMEOUT_S, seed=delay_ms)
     try:
