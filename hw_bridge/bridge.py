@@ -318,9 +318,9 @@ class CanBridge:
                 self._p[i], self._v[i], self._t[i], self._last_reply[i] = r.p, r.v, r.t, r.rx_time
                 self._outstanding[i] -= len(replies[j])
                 sent = self._unanswered[i]
-                for r in replies[j]:
+                for reply in replies[j]:
                     if sent:
-                        late = r.rx_time - sent.popleft()
+                        late = reply.rx_time - sent.popleft()
                         if late > timeout:
                             self._late_s[i] = late
 

@@ -217,3 +217,33 @@ def test_config_errors_name_the_key_expected_and_got(tmp_path):
         load_run_config(tmp_path / "e.toml", watchdog="off")
     with pytest.raises(ConfigError, match="above 1 exceeds the robot's envelope"):
         load_run_config(tmp_path / "e.toml", attack_scale=2.0)
+
+
+def test_a_reply_is_stamped_when_it_arrived_not_when_the_host_read_it():
+    """The late-reply rule times replies by the interface's receive stamp: a reply that waited 40 ms in the
+    socket while the host was busy still arrived on time."""
+    import time
+
+    import can
+
+    from hw_bridge.mit_codec import pack_reply
+    from hw_bridge.motor_bus import MotorBus
+
+    cfg = virtual_config()
+    joint = "FR_calf_joint"
+    m = cfg.can.motors[joint]
+    bus = MotorBus(cfg.can)
+    bus.open()
+    motor = can.Bus(interface="virtual", channel=cfg.can.buses[m.bus].channel)
+    try:
+        sent = time.monotonic()
+        motor.send(can.Message(arbitration_id=cfg.can.buses[m.bus].host_id, is_extended_id=False,
+                               data=pack_reply(cfg.can.limits(joint), m.can_id, 0.1, 0.0, 0.0)))
+        time.sleep(0.04)
+        bus.drain()
+        read = time.monotonic()
+        (reply,) = bus.take_replies()[joint]
+        assert abs(reply.rx_time - sent) < 0.005 and read - reply.rx_time > 0.03
+    finally:
+        motor.shutdown()
+        bus.close()
