@@ -112,6 +112,7 @@ class CanBridge:
         self.exchange_s: list[float] = []      # read(): from the poll's first frame to the last reply
         self.command_latency_s: list[float] = []  # the tick's start (at_tick() or read()) to its last command frame
         self.state_age_s: list[float] = []     # from the poll read() used to the last command frame sent
+        self.reply_latency_s: list[float] = []  # each reply's arrival after its frame (polls and commands alike)
         self._read_at: float | None = None     # read() called
         self._tick_at: float | None = None     # the tick's deadline, from at_tick() (without a daemon: None)
         self._polled: tuple[float, float] | None = None   # a poll sent ahead of read() (prefetch): first, last frame
@@ -252,7 +253,8 @@ class CanBridge:
     def timing_samples(self) -> dict[str, list[float]]:
         """The newest timing samples, seconds (what `locokit run`'s summary reports as `bridge_timing_ms`)."""
         return {"read_round_trip": list(self.exchange_s), "write_to_last_frame": list(self.send_latency_s),
-                "tick_to_last_command": list(self.command_latency_s), "poll_to_last_command": list(self.state_age_s)}
+                "tick_to_last_command": list(self.command_latency_s), "poll_to_last_command": list(self.state_age_s),
+                "reply_latency": list(self.reply_latency_s)}
 
     def prefetch(self, wait_s: float = 0.0) -> None:
         """Poll every motor now, ahead of the tick, and take the replies that come within `wait_s` (and within
@@ -321,6 +323,8 @@ class CanBridge:
                 for reply in replies[j]:
                     if sent:
                         late = reply.rx_time - sent.popleft()
+                        if self._active:
+                            _keep(self.reply_latency_s, late)
                         if late > timeout:
                             self._late_s[i] = late
 

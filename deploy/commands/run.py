@@ -84,7 +84,7 @@ def format_summary(s: dict) -> str:
     bt = s.get("bridge_timing_ms")
     if bt and bt["tick_to_last_command"]["p50"] is not None:
         labels = {"read_round_trip": "poll to last reply", "write_to_last_frame": "write() to last frame",
-                  "tick_to_last_command": "tick to last command"}
+                  "tick_to_last_command": "tick to last command", "reply_latency": "reply after its frame"}
         lines.append("  CAN timing: " + ", ".join(f"{labels.get(name, name)} p50 {v['p50']:.2f} / p99 {v['p99']:.2f} ms"
                                                  for name, v in bt.items() if v["p50"] is not None))
     lines.append("  events:")

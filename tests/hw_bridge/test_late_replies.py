@@ -81,3 +81,20 @@ def test_one_lost_reply_of_either_frame_costs_one_miss(lead):
             assert max(misses) == 1 and misses[-1] == 0, misses
     finally:
         run.close()
+
+
+def test_each_replys_latency_after_its_frame_is_reported(lead):
+    """`timing_samples()["reply_latency"]`: what the timeout is judged against, by the receive stamp. The timed
+    bus answers 0.4-0.8 ms after each frame (the frames of a send leave up to 0.2 ms before its end). A delay
+    shows, though once frames are given up a late reply is timed against a younger frame than its own."""
+    run = TimedRun(lead, TIMEOUT_S)
+    try:
+        run.ticks(10)
+        on_time = run.bridge.timing_samples()["reply_latency"]
+        assert len(on_time) >= 10 * 2 * 12 and min(on_time) >= 0.0002 and max(on_time) <= 0.0009
+        run.bridge.reply_latency_s.clear()
+        run.bus.delays[MOTOR] = (run.clock.t, 0.012)
+        run.ticks(3)
+        assert max(run.bridge.timing_samples()["reply_latency"]) > 0.005
+    finally:
+        run.close()
