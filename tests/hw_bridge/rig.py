@@ -20,12 +20,15 @@ ROOT = Path(__file__).resolve().parents[2]
 _channels = itertools.count()
 
 
-def virtual_config(**can_overrides):
-    """configs/a1_hw.toml on fresh `virtual` buses; a generous reply timeout (two threads share the GIL here)."""
+def virtual_config(imu_stale_s: float | None = None, **can_overrides):
+    """configs/a1_hw.toml on fresh `virtual` buses; a generous reply timeout (two threads share the GIL here);
+    `imu_stale_s` replaces [can.imu] stale_timeout_s."""
     cfg = load_run_config(ROOT / "configs" / "a1_hw.toml")
     k = next(_channels)
     buses = {name: dataclasses.replace(b, interface="virtual", channel=f"rig{k}_{name}")
              for name, b in cfg.can.buses.items()}
+    if imu_stale_s is not None:
+        can_overrides["imu"] = dataclasses.replace(cfg.can.imu, stale_timeout_s=imu_stale_s)
     can = dataclasses.replace(cfg.can, buses=buses, **({"reply_timeout_s": 0.01} | can_overrides))
     return dataclasses.replace(cfg, can=can)
 
@@ -42,8 +45,8 @@ def make_bridge(cfg, imu, **kw) -> CanBridge:
 
 
 class Rig:
-    def __init__(self, faults=(), **can_overrides) -> None:
-        self.cfg = virtual_config(**can_overrides)
+    def __init__(self, faults=(), imu_stale_s: float | None = None, **can_overrides) -> None:
+        self.cfg = virtual_config(imu_stale_s, **can_overrides)
         self.imu = ManualImu()
         self.emulator = CanEmulator(self.cfg, faults=faults, imu_sink=self.imu.put).start()
         self.bridge = make_bridge(self.cfg, self.imu, imu_wait_s=1.0)

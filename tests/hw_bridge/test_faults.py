@@ -29,7 +29,9 @@ class Run:
     """A rig with the daemon on it; `ticks(n)` runs n ticks; events are collected."""
 
     def __init__(self, **can_overrides) -> None:
-        self.rig = Rig(**({"shutdown_damping_s": 0.05} | can_overrides))
+        # The IMU's stale rule (50 ms in a1_hw.toml) is not what these tests look at, and a loaded host can stall
+        # the emulator's thread past it (129 ms once, at the second tick): here it allows 0.25 s.
+        self.rig = Rig(imu_stale_s=0.25, **({"shutdown_damping_s": 0.05} | can_overrides))
         cfg = self.rig.cfg
         self.transport = InProcessTransport()
         self.events: list[Event] = []
