@@ -63,12 +63,32 @@ class Run:
         self.transport.close()
 
 
+LEADS = pytest.mark.parametrize("lead", [0.0, 0.0045], ids=["poll_at_tick", "poll_ahead"])
+
+
 @pytest.fixture(params=[0.0, 0.0045], ids=["poll_at_tick", "poll_ahead"])
 def run(request):
     """Both ways the daemon polls: in the tick's read(), and ahead of the tick (`poll_lead_s`, a1_hw.toml's)."""
     r = Run(poll_lead_s=request.param)
     yield r
     r.close()
+
+
+def on_a_steady_host(lead: float, scenario, attempts: int = 3) -> None:
+    """`scenario(run)` on a fresh Run; a failure counts only if the emulator kept up with the wall clock. A VM that
+    stalls the emulator past 20 ms (its skipped physics steps) makes its replies late, which the bridge rightly
+    takes for a fault, so that attempt is run again; every attempt stalled: skipped."""
+    for _ in range(attempts):
+        r = Run(poll_lead_s=lead)
+        try:
+            scenario(r)
+            return
+        except AssertionError:
+            if r.rig.emulator.report.skipped_steps == 0:
+                raise
+        finally:
+            r.close()
+    pytest.skip(f"the host stalled the emulator in each of {attempts} attempts")
 
 
 CASES = [
@@ -93,7 +113,12 @@ CASES = [
 
 @pytest.mark.parametrize(("fault", "named", "rule_ticks"), CASES,
                          ids=[c[0].kind + (f"_{c[0].param:g}ms" if c[0].kind == "delay" else "") for c in CASES])
-def test_an_injected_fault_damps_within_two_ticks_naming_the_motor(run, fault, named, rule_ticks):
+@LEADS
+def test_an_injected_fault_damps_within_two_ticks_naming_the_motor(lead, fault, named, rule_ticks):
+    on_a_steady_host(lead, lambda run: _fault_damps(run, fault, named, rule_ticks))
+
+
+def _fault_damps(run: Run, fault: InjectedFault, named: str, rule_ticks: int) -> None:
     run.ticks(10)
     assert run.trips() == [] and run.daemon.mode == "stand", run.trips()   # (a loaded host can be slower than 10 ms)
     since = run.rig.emulator.since_enabled()
@@ -115,9 +140,14 @@ def test_an_injected_fault_damps_within_two_ticks_naming_the_motor(run, fault, n
     assert eventually(lambda: run.damped_on_the_motors(unreachable))
 
 
-def test_one_lost_reply_costs_one_miss_and_no_fault(run):
+@LEADS
+def test_one_lost_reply_costs_one_miss_and_no_fault(lead):
     """The unanswered frame is given up, so the count of owed replies does not stay one off for good. (One reply
     is taken off the bus before the bridge sees it: the emulator's drop fault works by time, not by frame.)"""
+    on_a_steady_host(lead, _one_lost_reply)
+
+
+def _one_lost_reply(run: Run) -> None:
     run.ticks(10)
     bridge = run.rig.bridge
     joint = "RR_thigh_joint"
