@@ -45,16 +45,21 @@ def exp3(x: float, y: float, z: float):
             a * x * z - b * y, a * y * z + b * x, ct + a * z * z)
 
 
-@njit(C2(V2, f8, f8, f8), **_JIT)
-def rotate_by(rot, x: float, y: float, z: float):
-    """A new matrix rot @ exp3((x, y, z))."""
-    e = exp3(x, y, z)
+@njit(C2(V2, types.UniTuple(f8, 9)), **_JIT)
+def _times(rot, e):
+    """A new matrix rot @ e, e a row-major 3x3 (exp3's)."""
     out = np.empty((3, 3))
     for i in range(3):
         r0, r1, r2 = rot[i, 0], rot[i, 1], rot[i, 2]
         for j in range(3):
             out[i, j] = r0 * e[j] + r1 * e[3 + j] + r2 * e[6 + j]
     return out
+
+
+@njit(C2(V2, f8, f8, f8), **_JIT)
+def rotate_by(rot, x: float, y: float, z: float):
+    """A new matrix rot @ exp3((x, y, z))."""
+    return _times(rot, exp3(x, y, z))
 
 
 @njit(C2(V1), **_JIT)
@@ -137,8 +142,8 @@ def strapdown(rot, vel, pos, gyro, gyro_bias, accel, accel_bias, dt: float, f):
                         pos[2] + vel[2] * dt + half_dt2 * wz])
     new_vel = np.array([vel[0] + wx * dt, vel[1] + wy * dt, vel[2] + wz * dt])
     x, y, z = (gyro[0] - gyro_bias[0]) * dt, (gyro[1] - gyro_bias[1]) * dt, (gyro[2] - gyro_bias[2]) * dt
-    new_rot = rotate_by(rot, x, y, z)
     e = exp3(x, y, z)
+    new_rot = _times(rot, e)
     for i in range(3):
         for j in range(3):
             f[i, j] = e[3 * j + i]   # dtheta <- dtheta: step^T

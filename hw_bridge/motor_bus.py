@@ -123,7 +123,6 @@ class MotorBus:
         self.counters = {b: BusCounters() for b in self.config.buses}
         self.replies = {j: [] for j in self.joints}
         self._fds: dict[int, str] | None = None
-        self._wall_offset = 0.0   # time.time() - clock(), refreshed on every poll of the buses
 
     # -- lifecycle -------------------------------------------------------------------------
     def open(self) -> None:
@@ -206,7 +205,6 @@ class MotorBus:
 
     def _poll_once(self, waiting: dict[str, int]) -> bool:
         got = False
-        self._wall_offset = time.time() - self.clock()   # interfaces stamp frames on the wall clock
         for name, bus in self._buses.items():
             while True:
                 try:
@@ -274,5 +272,5 @@ class MotorBus:
         stamp that is not a wall-clock time of the last second (some adapters count from their own start) gives
         way to the time it was read."""
         now = self.clock()
-        t = msg.timestamp - self._wall_offset
+        t = msg.timestamp - (time.time() - now)   # the interfaces stamp on the wall clock
         return t if now - 1.0 <= t <= now else now
