@@ -30,23 +30,21 @@ from sim_bridge.batch_env import BatchEnv  # noqa: E402
 
 TARGET = 30_000.0
 WARM_UP = 10  # policy steps before timing: the spawn drop and first contacts
+Actions = Callable[[np.ndarray], np.ndarray]
 
 
-def random_actions(seed: int) -> Callable[[np.ndarray], np.ndarray]:
+def random_actions(seed: int) -> Actions:
     rng = np.random.default_rng(seed)
     return lambda obs: rng.uniform(-1.0, 1.0, (len(obs), 12))
 
 
-def policy_actions(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+def policy_actions(path: Path) -> Actions:
     net = torch.jit.load(str(path))
 
     def act(obs: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             return net(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
     return act
-
-
-Actions = Callable[[np.ndarray], np.ndarray]
 
 
 def env_rate(cfg: TrainConfig, act: Actions, steps: int, nthread: int) -> tuple[float, float]:

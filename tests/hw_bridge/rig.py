@@ -18,6 +18,8 @@ from sim_bridge.model import urdf_path
 
 ROOT = Path(__file__).resolve().parents[2]
 _channels = itertools.count()
+# Both ways the daemon polls: in the tick's read(), and ahead of the tick by a1_hw.toml's `poll_lead_s`.
+POLL_LEADS = {"poll_at_tick": 0.0, "poll_ahead": load_run_config(ROOT / "configs" / "a1_hw.toml").can.poll_lead_s}
 
 
 def virtual_config(imu_stale_s: float | None = None, **can_overrides):

@@ -20,7 +20,7 @@ from deploy.daemon import Daemon, Stack
 from deploy.rt_publisher import InlinePublisher
 from deploy.stack import make_estimator, make_watchdog
 from hw_bridge.fault_injection import InjectedFault
-from tests.hw_bridge.rig import Rig, eventually
+from tests.hw_bridge.rig import POLL_LEADS, Rig, eventually
 
 PERIOD = 0.02
 
@@ -63,10 +63,11 @@ class Run:
         self.transport.close()
 
 
-LEADS = pytest.mark.parametrize("lead", [0.0, 0.0045], ids=["poll_at_tick", "poll_ahead"])
+LEADS = pytest.mark.parametrize("lead", POLL_LEADS.values(), ids=POLL_LEADS.keys())
+POLL_AHEAD_S = POLL_LEADS["poll_ahead"]
 
 
-@pytest.fixture(params=[0.0, 0.0045], ids=["poll_at_tick", "poll_ahead"])
+@pytest.fixture(params=POLL_LEADS.values(), ids=POLL_LEADS.keys())
 def run(request):
     """Both ways the daemon polls: in the tick's read(), and ahead of the tick (`poll_lead_s`, a1_hw.toml's)."""
     r = Run(poll_lead_s=request.param)
@@ -235,7 +236,7 @@ def test_ctrl_c_in_the_daemon_damps_and_close_exits_motor_mode(run):
 
 
 def test_with_a_poll_lead_each_tick_finds_its_state_read_and_estimated_before_it_starts():
-    r = Run(poll_lead_s=0.0045)
+    r = Run(poll_lead_s=POLL_AHEAD_S)
     try:
         clock, bridge, est = r.daemon.stack.clock, r.rig.bridge, r.daemon.stack.estimator
         log: list[tuple[str, float]] = []
@@ -264,7 +265,7 @@ def test_with_a_poll_lead_each_tick_finds_its_state_read_and_estimated_before_it
 
 
 def test_a_failure_while_sensing_ahead_of_the_tick_damps_in_that_tick():
-    r = Run(poll_lead_s=0.0045)
+    r = Run(poll_lead_s=POLL_AHEAD_S)
     try:
         r.ticks(10)
         est = r.daemon.stack.estimator

@@ -12,13 +12,14 @@ from __future__ import annotations
 
 import pytest
 
+from tests.hw_bridge.rig import POLL_LEADS
 from tests.hw_bridge.timed_bus import TimedRun
 
 TIMEOUT_S = 0.008        # configs/a1_hw.toml
 MOTOR = "FL_thigh_joint"
 
 
-@pytest.fixture(params=[0.0, 0.0045], ids=["poll_at_tick", "poll_ahead"])
+@pytest.fixture(params=POLL_LEADS.values(), ids=POLL_LEADS.keys())
 def lead(request):
     return request.param
 

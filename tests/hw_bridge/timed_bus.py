@@ -131,10 +131,11 @@ class TimedRun:
         zeros = np.zeros(len(names))
         for _ in range(n):
             tick = self.tick_time(self.k)
-            if self.lead > 0:
+            if self.lead > 0:   # the poll ahead, read at once (sensing ahead)
                 clock.t = max(clock.t, tick - self.lead)
                 b.prefetch(tick - 0.0005 - clock.t)
-            clock.t = max(clock.t, tick) if self.lead == 0 else clock.t
+            else:
+                clock.t = max(clock.t, tick)
             self._put_imu()
             frame = b.read()
             clock.t += self._rng.uniform(0.0005, 0.0009)   # the estimator
