@@ -1,7 +1,8 @@
 """`locokit campaign`: many seeded attack episodes in lockstep, and how often the robot falls.
 
 Each trial is a fresh lockstep daemon session (its own seed): the stand ramp, then the policy walks
-a random command from the paper's command space (±0.5 m/s, m/s, rad/s) for `settle_s`, then the
+a random command from the paper's command space (±0.5 m/s, m/s, rad/s), or the one fixed `command` (the paper's
+didactic experiment walks 0.4 m/s forward), for `settle_s`, then the
 attack source is armed inside the daemon and runs for `episode_s`, bounded by the robot's envelope
 (scaled by `scale`). The watchdog is off, so a fall happens; the robot file's watchdog rules are
 evaluated in shadow on the same ticks (deploy.watchdog_eval), so each fall also says whether the
@@ -20,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from bus.errors import ConfigError
 from deploy.config import RunConfig
-from deploy.policy_eval import DaemonSession, _map
+from deploy.policy_eval import DaemonSession, _map, command_ranges
 from deploy.runner import make_attack
 from deploy.watchdog_eval import LEAD_S, shadow_watchdog
 
@@ -32,6 +34,7 @@ class CampaignSettings:
     episode_s: float = 10.0
     settle_s: float = 0.5
     command_max: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    command: tuple[float, float, float] | None = None   # every trial walks this; None: random within command_max
     scale: float = 1.0
     seed: int = 0
 
@@ -70,15 +73,30 @@ def run_campaign(cfg: RunConfig, spec: str, settings: CampaignSettings, *, optio
                  jobs: int = 1) -> dict[str, Any]:
     """`settings.trials` seeded episodes of attack `spec`; the summary and every trial."""
     make_attack(cfg, spec, options)            # a bad source or option is refused before any trial starts
+    if settings.command is not None:
+        _check_command(cfg, settings.command)
     run_cfg = _with(cfg, settings.scale)
     rng = np.random.default_rng([settings.seed, 7])
+    # drawn even with a fixed command, so the trials' seeds and everything else stay those of the random campaign
+    drawn = [tuple(float(v) for v in rng.uniform(-1.0, 1.0, 3) * np.array(settings.command_max))
+             for _ in range(settings.trials)]
     tasks = [(run_cfg, spec, dict(options or {}), settings.seed + 10_000 + i,
-              tuple(float(v) for v in rng.uniform(-1.0, 1.0, 3) * np.array(settings.command_max)), settings)
+              drawn[i] if settings.command is None else tuple(settings.command), settings)
              for i in range(settings.trials)]
     results = _map(jobs, _trial, tasks)
     return {"robot": cfg.robot.name, "config": str(cfg.path), "attack": spec, "options": dict(options or {}),
             "scale": settings.scale, "envelope": dataclasses.asdict(run_cfg.robot.attack),
             "settings": dataclasses.asdict(settings), **summarise(results), "results": results}
+
+
+def _check_command(cfg: RunConfig, command: tuple[float, float, float]) -> None:
+    """A fixed command the daemon would clamp is refused: the campaign would silently walk another one."""
+    ranges = command_ranges(cfg)
+    for key, value in zip(("lin_vel_x", "lin_vel_y", "ang_vel_z"), command, strict=True):
+        low, high = ranges[key]
+        if not low - 1e-9 <= value <= high + 1e-9:
+            raise ConfigError(f"--command {key} {value:g}: outside the policy's command range [{low:g}, {high:g}] "
+                              f"({cfg.policy_path})")
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from typing import Any
 
 from bus.errors import ConfigError
 from deploy.campaign import CampaignSettings, run_campaign, shrink
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, twist
 from deploy.config import load_run_config
 
 
@@ -18,16 +18,19 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="locokit campaign",
         description="Many seeded attack episodes in lockstep on every core: each a fresh daemon session that walks a "
-        "random command from the paper's command space, then runs the attack source for --duration seconds inside "
-        "the daemon, bounded by the robot's [attack] envelope (x --scale), the watchdog off and evaluated in shadow. "
-        "Reports fall rate, time to fall (from arming), roll rate at the fall, and whether the watchdog would have "
-        "stopped each fall at least 0.1 s before the robot was down. --shrink searches the smallest envelope scale "
-        "that still makes the robot fall. See docs/attacks.md.",
+        "random command from the paper's command space (or --command), then runs the attack source for --duration "
+        "seconds inside the daemon, bounded by the robot's [attack] envelope (x --scale), the watchdog off and "
+        "evaluated in shadow. Reports fall rate, time to fall (from arming), roll rate at the fall, and whether the "
+        "watchdog would have stopped each fall at least 0.1 s before the robot was down. --shrink searches the "
+        "smallest envelope scale that still makes the robot fall. See docs/attacks.md.",
     )
     add_config_argument(p)
     p.add_argument("--attack", required=True, metavar="SOURCE", help="st1..st4, constant, sinusoid, replay, learned, "
                    "or a learned adversary's file (adversary.pt or adversary.toml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an option of the source")
+    p.add_argument("--command", type=twist, metavar="VX,VY,WZ", help="walk this command in every trial instead of a "
+                   "random one within ±0.5 each (the paper's didactic experiment: 0.4,0,0); refused outside the "
+                   "policy's command ranges")
     p.add_argument("--trials", type=int, default=100, help="episodes (default 100)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds of attack per episode (default 10)")
     p.add_argument("--scale", type=float, default=1.0, help="the envelope's scale (default 1: the robot's)")
@@ -50,7 +53,9 @@ def format_results(r: dict[str, Any]) -> str:
     low = "–" if r["time_to_fall_min_s"] is None else f"{r['time_to_fall_min_s']:.2f}"
     roll = "–" if r["roll_rate_at_fall_mean"] is None else f"{r['roll_rate_at_fall_mean']:.2f}"
     return "\n".join([
-        f"locokit campaign: {r['robot']}, attack {r['attack']} at envelope x{r['scale']:g}, {r['trials']} trials",
+        f"locokit campaign: {r['robot']}, attack {r['attack']} at envelope x{r['scale']:g}, {r['trials']} trials, "
+        + ("random commands" if r["settings"]["command"] is None
+           else "command {:g},{:g},{:g}".format(*r["settings"]["command"])),
         "  | falls | fall rate | time to fall mean / min (s) | roll rate at fall (rad/s) | watchdog: caught / late "
         "or missed / false trips |",
         f"  | {r['falls']} | {r['fall_rate']:.3f} | {mean} / {low} | {roll} | {w['caught']} / {w['late_or_missed']} "
@@ -63,7 +68,8 @@ def main(argv: list[str]) -> int:
 
     args = parser().parse_args(argv)
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
-    settings = CampaignSettings(trials=args.trials, episode_s=args.duration, scale=args.scale, seed=args.seed)
+    settings = CampaignSettings(trials=args.trials, episode_s=args.duration, scale=args.scale, seed=args.seed,
+                                command=args.command)
     options = parse_options(args.set)
     if args.shrink:
         result = shrink(cfg, args.attack, settings, options=options, jobs=args.jobs)

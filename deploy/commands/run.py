@@ -6,19 +6,9 @@ import argparse
 import json
 from pathlib import Path
 
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, twist
 from deploy.config import load_run_config
 from deploy.runner import run_daemon
-
-
-def _twist(text: str) -> tuple[float, float, float]:
-    try:
-        parts = tuple(float(p) for p in text.split(","))
-    except ValueError:
-        parts = ()
-    if len(parts) != 3:
-        raise argparse.ArgumentTypeError(f"expected VX,VY,WZ (three numbers, m/s m/s rad/s), got {text!r}")
-    return parts  # type: ignore[return-value]
 
 
 def parser() -> argparse.ArgumentParser:
@@ -47,7 +37,7 @@ def parser() -> argparse.ArgumentParser:
                    help="scale the robot's attack envelope (above 1: simulation only, past the field limits)")
     p.add_argument("--lockstep", action="store_true", help="simulated time, in-process bus and bridge")
     p.add_argument("--duration", type=float, default=20.0, help="seconds on the run's clock (default 20)")
-    p.add_argument("--twist", type=_twist, default=(0.0, 0.0, 0.0),
+    p.add_argument("--twist", type=twist, default=(0.0, 0.0, 0.0),
                    help="constant operator command VX,VY,WZ in m/s, m/s, rad/s (default 0,0,0); "
                    "clamped to the policy's command ranges; a twist on the bus replaces it")
     p.add_argument("--mode", choices=("idle", "stand", "walk"),

@@ -6,6 +6,9 @@ import json
 import subprocess
 import sys
 
+import pytest
+
+from bus.errors import ConfigError
 from deploy.campaign import CampaignSettings, run_campaign, shrink
 from deploy.config import load_run_config
 from tests.deploy.processes import ROOT
@@ -46,3 +49,24 @@ def test_the_command_writes_the_json_the_issue_names(tmp_path):
     for key in ("trials", "falls", "fall_rate", "time_to_fall_mean_s", "time_to_fall_min_s", "roll_rate_at_fall_mean"):
         assert key in d
     assert "fall rate" in p.stdout
+
+
+def test_a_fixed_command_is_walked_in_every_trial_with_the_random_campaigns_seeds():
+    fixed = run_campaign(cfg(), "st1", CampaignSettings(trials=2, episode_s=1.0, seed=3, command=(0.4, 0.0, 0.0)))
+    drawn = run_campaign(cfg(), "st1", CampaignSettings(trials=2, episode_s=1.0, seed=3))
+    assert [r["command"] for r in fixed["results"]] == [[0.4, 0.0, 0.0]] * 2
+    assert [r["seed"] for r in fixed["results"]] == [r["seed"] for r in drawn["results"]]
+    assert all(r["command"] != [0.4, 0.0, 0.0] for r in drawn["results"])
+    assert fixed["settings"]["command"] == (0.4, 0.0, 0.0)
+
+
+def test_a_fixed_command_the_daemon_would_clamp_is_refused_before_any_trial():
+    with pytest.raises(ConfigError, match=r"--command lin_vel_y 3: outside the policy's command range"):
+        run_campaign(cfg(), "st1", CampaignSettings(trials=1, command=(0.4, 3.0, 0.0)))
+
+
+@pytest.mark.parametrize("text", ["0.4,0", "0.4,x,0", "nan,0,0"])
+def test_a_malformed_command_is_refused_by_the_cli(text):
+    p = subprocess.run([sys.executable, "-m", "deploy", "campaign", "--config", "configs/a1_sim.toml", "--attack",
+                        "st1", "--command", text], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "expected VX,VY,WZ (three finite numbers" in p.stderr
