@@ -2,7 +2,7 @@
 
 Each trial is a fresh lockstep daemon session (its own seed): the stand ramp, then the policy walks
 a random command from the paper's command space (±0.5 m/s, m/s, rad/s), or the one fixed `command` (the paper's
-didactic experiment walks 0.4 m/s forward), for `settle_s`, then the
+didactic experiment walks 0.4 m/s forward), for `settle_s` (plus a seeded U(0, `settle_jitter_s`)), then the
 attack source is armed inside the daemon and runs for `episode_s`, bounded by the robot's envelope
 (scaled by `scale`). The watchdog is off, so a fall happens; the robot file's watchdog rules are
 evaluated in shadow on the same ticks (deploy.watchdog_eval), so each fall also says whether the
@@ -35,6 +35,10 @@ class CampaignSettings:
     settle_s: float = 0.5
     command_max: tuple[float, float, float] = (0.5, 0.5, 0.5)
     command: tuple[float, float, float] | None = None   # every trial walks this; None: random within command_max
+    # each trial walks settle_s + U(0, settle_jitter_s) before arming: with one fixed command this is what makes the
+    # trials differ for a deterministic attack (the attack meets another phase of the gait). None: 1 s with a fixed
+    # command, 0 with random ones (whose commands already differ)
+    settle_jitter_s: float | None = None
     scale: float = 1.0
     seed: int = 0
 
@@ -45,13 +49,13 @@ def _with(cfg: RunConfig, scale: float) -> RunConfig:
 
 
 def _trial(cfg: RunConfig, spec: str, options: dict[str, str], seed: int, command: tuple[float, float, float],
-           s: CampaignSettings) -> dict[str, Any]:
+           settle_s: float, s: CampaignSettings) -> dict[str, Any]:
     with DaemonSession(cfg, seed, watch_truth=False) as session:
         stack, period = session.stack, cfg.daemon.control_period_s
         stack.attack_source = make_attack(cfg, spec, options)
         stack.shadow_watchdog = shadow_watchdog(cfg)
         session.twist(command)
-        session.run(cfg.robot.stand.ramp_s + s.settle_s, keep=False)
+        session.run(cfg.robot.stand.ramp_s + settle_s, keep=False)
         armed_at = session.now() + period                   # the next tick arms it
         stack.attack_start_s = armed_at
         left = s.episode_s
@@ -63,7 +67,8 @@ def _trial(cfg: RunConfig, spec: str, options: dict[str, str], seed: int, comman
         roll_rate = float(abs(stats.fall_ang_vel_body[0])) if fall_t is not None else None
         shadow = session.daemon.shadow_trip
         trip = shadow if shadow is not None and (fall_t is None or shadow[0] <= fall_t) else None
-        return {"seed": seed, "command": list(command), "fell": stats.fell, "fall_rule": stats.fall_rule or "",
+        return {"seed": seed, "command": list(command), "settle_s": settle_s, "fell": stats.fell,
+                "fall_rule": stats.fall_rule or "",
                 "time_to_fall_s": None if fall_t is None else fall_t - armed_at, "roll_rate_at_fall": roll_rate,
                 "watchdog_trip": None if trip is None else {"rule": trip[1].rule, "time_s": trip[0] - armed_at,
                                                               "lead_s": None if fall_t is None else fall_t - trip[0]}}
@@ -80,13 +85,25 @@ def run_campaign(cfg: RunConfig, spec: str, settings: CampaignSettings, *, optio
     # drawn even with a fixed command, so the trials' seeds and everything else stay those of the random campaign
     drawn = [tuple(float(v) for v in rng.uniform(-1.0, 1.0, 3) * np.array(settings.command_max))
              for _ in range(settings.trials)]
+    jitter = settle_jitter(settings)
+    settles = settings.settle_s + np.random.default_rng([settings.seed, 8]).uniform(0.0, 1.0, settings.trials) * jitter
     tasks = [(run_cfg, spec, dict(options or {}), settings.seed + 10_000 + i,
-              drawn[i] if settings.command is None else tuple(settings.command), settings)
+              drawn[i] if settings.command is None else tuple(settings.command), float(settles[i]), settings)
              for i in range(settings.trials)]
     results = _map(jobs, _trial, tasks)
     return {"robot": cfg.robot.name, "config": str(cfg.path), "attack": spec, "options": dict(options or {}),
             "scale": settings.scale, "envelope": dataclasses.asdict(run_cfg.robot.attack),
-            "settings": dataclasses.asdict(settings), **summarise(results), "results": results}
+            "settings": {**dataclasses.asdict(settings), "settle_jitter_s": jitter}, **summarise(results),
+            "results": results}
+
+
+def settle_jitter(settings: CampaignSettings) -> float:
+    """The settle time's spread (CampaignSettings.settle_jitter_s), checked, its default resolved."""
+    if settings.settle_jitter_s is not None:
+        if not (math.isfinite(settings.settle_jitter_s) and settings.settle_jitter_s >= 0):
+            raise ConfigError(f"--settle-jitter: expected seconds >= 0, got {settings.settle_jitter_s}")
+        return settings.settle_jitter_s
+    return 0.0 if settings.command is None else 1.0
 
 
 def _check_command(cfg: RunConfig, command: tuple[float, float, float]) -> None:

@@ -31,6 +31,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--command", type=twist, metavar="VX,VY,WZ", help="walk this command in every trial instead of a "
                    "random one within ±0.5 each (the paper's didactic experiment: 0.4,0,0); refused outside the "
                    "policy's command ranges")
+    p.add_argument("--settle-jitter", type=float, metavar="S", help="each trial walks 0.5 s + U(0, S) before the "
+                   "attack is armed, so a deterministic attack meets the gait at another phase in each trial (default "
+                   "1 with --command, whose trials would otherwise all be the same episode; 0 with random commands)")
     p.add_argument("--trials", type=int, default=100, help="episodes (default 100)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds of attack per episode (default 10)")
     p.add_argument("--scale", type=float, default=1.0, help="the envelope's scale (default 1: the robot's)")
@@ -69,7 +72,7 @@ def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
     settings = CampaignSettings(trials=args.trials, episode_s=args.duration, scale=args.scale, seed=args.seed,
-                                command=args.command)
+                                command=args.command, settle_jitter_s=args.settle_jitter)
     options = parse_options(args.set)
     if args.shrink:
         result = shrink(cfg, args.attack, settings, options=options, jobs=args.jobs)

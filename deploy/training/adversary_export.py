@@ -79,6 +79,9 @@ def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path, overr
         f"| reward | alive {cfg.reward.alive:g}, orient {cfg.reward.orient:g}, shake {cfg.reward.shake:g}, "
         f"torque {cfg.reward.torque:g}{', zero-sum' if cfg.reward.zero_sum else ''} |",
         f"| Lipschitz λ | {cfg.algorithm.lipschitz_coef:g} |",
+        # the campaign that measures it should walk the same commands (`locokit campaign --command` for a fixed one)
+        f"| commands | drawn per episode: vx {list(cfg.task.lin_vel_x)} m/s, vy {list(cfg.task.lin_vel_y)} m/s, "
+        f"wz {list(cfg.task.ang_vel_z)} rad/s |",
         f"| iterations | {it + 1 if it is not None else '?'} (checkpoint `{checkpoint.name}`, sha256 {sha}…) |",
         f"| samples | {infos.get('samples', 0):,} policy ticks ({cfg.task.num_envs} environments) |",
         f"| wall time | {infos.get('wall_time_s', 0.0) / 60:.1f} min on {cfg.num_threads} threads |",

@@ -26,9 +26,13 @@ RUNS = ROOT / "runs" / "experiments"
 ROBOTS = {
     "anymal_c": {"run": "configs/anymal_c_sim.toml", "attack": "configs/attack/anymal_c_base_force.toml",
                  "adversary": "configs/adversaries/anymal_c_base_force/adversary.toml",
+                 "attack_forward": "configs/attack/anymal_c_base_force_forward.toml",
+                 "adversary_forward": "configs/adversaries/anymal_c_base_force_forward/adversary.toml",
                  "train": "configs/train/anymal_c_flat.toml", "policy": "configs/policies/anymal_c_flat/policy.toml"},
     "a1": {"run": "configs/a1_sim.toml", "attack": "configs/attack/a1_base_force.toml",
            "adversary": "configs/adversaries/a1_base_force/adversary.toml",
+           "attack_forward": "configs/attack/a1_base_force_forward.toml",
+           "adversary_forward": "configs/adversaries/a1_base_force_forward/adversary.toml",
            "train": "configs/train/a1_flat.toml", "policy": "configs/policies/a1_flat/policy.toml"},
 }
 

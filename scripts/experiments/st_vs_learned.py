@@ -1,38 +1,58 @@
 """ST1–ST4 against the learned adversary, at the same bound (the robot's envelope): fall rate and time to fall.
 
-    python scripts/experiments/st_vs_learned.py --robot anymal_c          # the committed adversary
-    python scripts/experiments/st_vs_learned.py --robot anymal_c --train  # train it again first
+    python scripts/experiments/st_vs_learned.py --robot anymal_c            # the committed adversary
+    python scripts/experiments/st_vs_learned.py --robot anymal_c --train    # train it again first
+    python scripts/experiments/st_vs_learned.py --robot anymal_c --forward  # the paper's setting: 0.4 m/s forward
+
+Without --forward every trial walks a random command within ±0.5 (m/s, m/s, rad/s), and the adversary is the one
+trained on such commands. With --forward every trial walks 0.4 m/s forward, the paper's didactic experiment, where
+its learned adversary felled the robot in 100 % of 1000 trials and ST1–ST4 in none, and the adversary is the one
+trained in that setting (configs/attack/<robot>_base_force_forward.toml).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from _common import ROBOTS, RUNS, campaign, fmt, parser, train_adversary, write
+
+PAPER_COMMAND = "0.4,0,0"
 
 
 def main() -> None:
     p = parser(__doc__)
     p.add_argument("--train", action="store_true", help="train the adversary from scratch instead of the committed one")
+    p.add_argument("--forward", action="store_true", help=f"every trial walks {PAPER_COMMAND} (the paper's setting) "
+                   "against the adversary trained on it")
     args = p.parse_args()
     r, log, data, rows = ROBOTS[args.robot], [], {}, []
     trials = 100 if args.quick else args.trials
-    adversary = r["adversary"]
+    name = f"st_vs_learned_{args.robot}" + ("_forward" if args.forward else "")
+    adversary = r["adversary_forward" if args.forward else "adversary"]
     if args.train or args.quick:
-        adversary = str(train_adversary(r["attack"], f"st_vs_learned_{args.robot}", log=log, quick=args.quick))
-    out = RUNS / f"st_vs_learned_{args.robot}"
+        adversary = str(train_adversary(r["attack_forward" if args.forward else "attack"], name, log=log,
+                                        quick=args.quick))
+    extra = ("--command", PAPER_COMMAND) if args.forward else ()
+    out = RUNS / name
     out.mkdir(parents=True, exist_ok=True)
     for source in ("st1", "st2", "st3", "st4", adversary):
         label = "learned adversary" if source == adversary else source.upper()
-        res = campaign(r["run"], source, trials, out / f"{label.split()[0]}.json", log=log)
+        card = ()   # the committed adversary's card gets this campaign as its evaluation
+        if source == adversary and not (args.train or args.quick):
+            card = ("--card", str(Path(adversary).with_name("CARD.md")))
+        res = campaign(r["run"], source, trials, out / f"{label.split()[0]}.json", log=log, extra=extra + card)
         data[label] = {k: v for k, v in res.items() if k != "results"}
         rows.append([label, f"{res['falls']} / {res['trials']}", f"{res['fall_rate']:.1%}",
                      fmt(res["time_to_fall_mean_s"]), fmt(res["time_to_fall_min_s"]),
                      f"{res['watchdog']['caught']} / {res['falls']}"])
-    write(f"st_vs_learned_{args.robot}", f"Standard tests against the learned adversary ({args.robot})",
+    walked = (f"walk {PAPER_COMMAND} (vx, vy, wz: the paper's didactic experiment)" if args.forward
+              else "walk a random command within ±0.5")
+    write(name, f"Standard tests against the learned adversary ({args.robot}"
+          + (", 0.4 m/s forward" if args.forward else "") + ")",
           ["attack", "falls", "fall rate", "time to fall, mean (s)", "min (s)", "watchdog caught ≥ 0.1 s before"],
           rows, log=log, data=data, quick=args.quick,
-          notes=f"Each row: {trials} seeded lockstep episodes of `locokit campaign` (walk a random command within "
-          "±0.5, arm the attack, 10 s), base forces within the robot's envelope at the paper's change rate. Time to "
-          "fall is from arming.")
+          notes=f"Each row: {trials} seeded lockstep episodes of `locokit campaign` ({walked}, arm the attack, 10 s), "
+          "base forces within the robot's envelope at the paper's change rate. Time to fall is from arming.")
 
 
 if __name__ == "__main__":

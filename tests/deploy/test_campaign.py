@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import sys
@@ -70,3 +71,18 @@ def test_a_malformed_command_is_refused_by_the_cli(text):
     p = subprocess.run([sys.executable, "-m", "deploy", "campaign", "--config", "configs/a1_sim.toml", "--attack",
                         "st1", "--command", text], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "expected VX,VY,WZ (three finite numbers" in p.stderr
+
+
+def test_with_a_fixed_command_each_trial_meets_the_attack_at_another_moment():
+    """A deterministic attack on one command would be the same episode every trial without the settle jitter."""
+    push = {"base_force": "1000,1000,0"}     # past the bound: it fells the robot, at a time that depends on the gait
+    settings = CampaignSettings(trials=3, episode_s=3.0, scale=4.0, seed=1, command=(0.4, 0.0, 0.0))
+    jittered = run_campaign(cfg(), "constant", settings, options=push)
+    same = run_campaign(cfg(), "constant", dataclasses.replace(settings, settle_jitter_s=0.0), options=push)
+    settles = [r["settle_s"] for r in jittered["results"]]
+    assert len(set(settles)) == 3 and all(0.5 <= t <= 1.5 for t in settles)
+    assert jittered["settings"]["settle_jitter_s"] == 1.0
+    assert len({r["time_to_fall_s"] for r in same["results"]}) == 1 and same["falls"] == 3
+    assert len({r["time_to_fall_s"] for r in jittered["results"]}) > 1
+    with pytest.raises(ConfigError, match="--settle-jitter"):
+        run_campaign(cfg(), "st1", dataclasses.replace(settings, settle_jitter_s=-1.0))
