@@ -46,10 +46,12 @@ def main(argv: list[str]) -> int:
           f"{result.wall_time_s / 60:.1f} min; checkpoint {result.checkpoint}")
     if not args.no_export:
         from deploy.training.adversary_export import export_trained_adversary
+        from deploy.training.export import relative_to_cwd
 
         # the options that change what is trained belong to the card's command; where files go does not
         given = {"--policy": args.policy, "--max-iterations": args.max_iterations, "--num-envs": args.num_envs,
-                 "--lipschitz": args.lipschitz, "--seed": args.seed}
+                 "--lipschitz": args.lipschitz, "--seed": args.seed,   # a resumed run has another history
+                 "--resume": relative_to_cwd(args.resume) if args.resume else None}
         overrides = " ".join(f"{k} {v}" for k, v in given.items() if v is not None)
         print(f"exported: {export_trained_adversary(cfg, result.checkpoint, overrides=overrides)}")
     return 0

@@ -58,7 +58,8 @@ def locokit(*args: Any, log: list[str]) -> None:
 
 def campaign(run_config: str, attack: str, trials: int, json_path: Path, *, log: list[str],
              policy: str | None = None, extra: tuple[str, ...] = ()) -> dict[str, Any]:
-    args = ["campaign", "--config", run_config, "--attack", attack, "--trials", trials, "--json", json_path, *extra]
+    shown = json_path.relative_to(ROOT) if json_path.is_relative_to(ROOT) else json_path   # a card quotes it
+    args = ["campaign", "--config", run_config, "--attack", attack, "--trials", trials, "--json", shown, *extra]
     if policy:
         args += ["--policy", policy]
     locokit(*args, log=log)

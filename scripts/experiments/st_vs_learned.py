@@ -45,8 +45,9 @@ def main() -> None:
         rows.append([label, f"{res['falls']} / {res['trials']}", f"{res['fall_rate']:.1%}",
                      fmt(res["time_to_fall_mean_s"]), fmt(res["time_to_fall_min_s"]),
                      f"{res['watchdog']['caught']} / {res['falls']}"])
-    walked = (f"walk {PAPER_COMMAND} (vx, vy, wz: the paper's didactic experiment)" if args.forward
-              else "walk a random command within ±0.5")
+    walked = (f"walk {PAPER_COMMAND} (vx, vy, wz: the paper's didactic experiment) for 0.5 s + U(0, 1) s, so each "
+              "trial meets the attack at another moment of the gait" if args.forward
+              else "walk a random command within ±0.5 for 0.5 s")
     write(name, f"Standard tests against the learned adversary ({args.robot}"
           + (", 0.4 m/s forward" if args.forward else "") + ")",
           ["attack", "falls", "fall rate", "time to fall, mean (s)", "min (s)", "watchdog caught ≥ 0.1 s before"],

@@ -1,0 +1,43 @@
+"""The committed adversaries: each loads through its contract (the golden pair checked), is small, and names the
+policy it was trained against; the paper-setting ones fell their robot in the daemon at the paper's command."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from attacker.adversary import LearnedAdversary
+from attacker.adversary_contract import load_adversary_contract
+from deploy.campaign import CampaignSettings, run_campaign
+from deploy.config import load_run_config
+from tests.deploy.processes import ROOT
+
+ADVERSARIES = sorted((ROOT / "configs" / "adversaries").glob("*/adversary.toml"))
+RUN_CONFIG = {"a1": "a1_sim.toml", "anymal_c": "anymal_c_sim.toml"}
+
+
+def test_there_are_committed_adversaries_for_both_robots():
+    names = {p.parent.name for p in ADVERSARIES}
+    assert {"a1_base_force", "anymal_c_base_force", "a1_base_force_forward", "anymal_c_base_force_forward"} <= names
+
+
+@pytest.mark.parametrize("path", ADVERSARIES, ids=lambda p: p.parent.name)
+def test_a_committed_adversary_loads_reproduces_and_is_small(path: Path):
+    robot = "anymal_c" if path.parent.name.startswith("anymal_c") else "a1"
+    cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot])
+    LearnedAdversary(cfg.robot.attack, period_s=0.02, contract=path)   # refuses a network off its golden pair
+    assert load_adversary_contract(path).file.stat().st_size < 5e6
+    assert (path.parent / "CARD.md").read_text().startswith(f"# {path.parent.name}: a learned adversary")
+
+
+@pytest.mark.parametrize("robot", sorted(RUN_CONFIG))
+def test_the_paper_setting_adversary_fells_its_robot_walking_forward(robot: str):
+    """At 0.4 m/s forward (what it was trained on) it fells the robot well inside the 10 s episode, every trial."""
+    adversary = ROOT / "configs" / "adversaries" / f"{robot}_base_force_forward" / "adversary.toml"
+    trained = tomllib.loads((ROOT / "configs" / "attack" / f"{robot}_base_force_forward.toml").read_text())["task"]
+    assert trained["lin_vel_x"] == [0.4, 0.4] and trained["lin_vel_y"] == trained["ang_vel_z"] == [0.0, 0.0]
+    cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot], estimator="truth")
+    r = run_campaign(cfg, str(adversary), CampaignSettings(trials=3, episode_s=5.0, seed=5, command=(0.4, 0.0, 0.0)))
+    assert r["falls"] == 3 and r["time_to_fall_mean_s"] < 3.0, r
