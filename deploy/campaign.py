@@ -81,14 +81,15 @@ def run_campaign(cfg: RunConfig, spec: str, settings: CampaignSettings, *, optio
     if settings.command is not None:
         _check_command(cfg, settings.command)
     run_cfg = _with(cfg, settings.scale)
-    rng = np.random.default_rng([settings.seed, 7])
-    # drawn even with a fixed command, so the trials' seeds and everything else stay those of the random campaign
-    drawn = [tuple(float(v) for v in rng.uniform(-1.0, 1.0, 3) * np.array(settings.command_max))
-             for _ in range(settings.trials)]
+    if settings.command is None:
+        rng = np.random.default_rng([settings.seed, 7])
+        commands = [tuple(float(v) for v in rng.uniform(-1.0, 1.0, 3) * np.array(settings.command_max))
+                    for _ in range(settings.trials)]
+    else:
+        commands = [tuple(settings.command)] * settings.trials
     jitter = settle_jitter(settings)
     settles = settings.settle_s + np.random.default_rng([settings.seed, 8]).uniform(0.0, 1.0, settings.trials) * jitter
-    tasks = [(run_cfg, spec, dict(options or {}), settings.seed + 10_000 + i,
-              drawn[i] if settings.command is None else tuple(settings.command), float(settles[i]), settings)
+    tasks = [(run_cfg, spec, dict(options or {}), settings.seed + 10_000 + i, commands[i], float(settles[i]), settings)
              for i in range(settings.trials)]
     results = _map(jobs, _trial, tasks)
     return {"robot": cfg.robot.name, "config": str(cfg.path), "attack": spec, "options": dict(options or {}),
