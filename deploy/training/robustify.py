@@ -54,13 +54,14 @@ class _RobustifyFile:
     learning_rate: float = 1.0e-4
     schedule: str = "adaptive"   # "fixed": finetune at learning_rate; "adaptive": rsl_rl moves it by the KL
     anchor_coef: float = 0.0     # > 0: hold the actor near its start on the unattacked envs (deploy/training/anchor)
+    push_force_scale: float = 1.0  # the task's random pushes go up to this x the robot's max_push_force_n
 
     def __post_init__(self) -> None:
         checks = {"max_iterations": self.max_iterations >= 1,
                   "critic_warmup_iterations": self.critic_warmup_iterations >= 0,
                   "adversary_fraction": 0 <= self.adversary_fraction <= 1, "envelope_scale": self.envelope_scale >= 0,
                   "init_std": self.init_std > 0, "learning_rate": self.learning_rate > 0,
-                  "schedule": self.schedule in ("fixed", "adaptive"),
+                  "schedule": self.schedule in ("fixed", "adaptive"), "push_force_scale": self.push_force_scale >= 0,
                   "anchor_coef": self.anchor_coef >= 0 and (self.anchor_coef == 0 or self.adversary_fraction < 1)}
         if bad := [k for k, ok in checks.items() if not ok]:
             raise ValueError(f"out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
@@ -101,7 +102,10 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     warmup = 0 if f.checkpoint else f.critic_warmup_iterations
     train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir, export_dir=rel / f.export_dir,
                               max_iterations=warmup + f.max_iterations, num_envs=overrides.get("num_envs"))
-    train = dataclasses.replace(train, name=f.name,
+    # A finetune may push harder than the robot's bound, for a margin at the bound; the bound itself (the
+    # robot file's, what the evaluations push with) is unchanged.
+    task = dataclasses.replace(train.task, max_push_force_n=f.push_force_scale * train.robot.max_push_force_n)
+    train = dataclasses.replace(train, name=f.name, task=task,
                                 algorithm=dataclasses.replace(train.algorithm, learning_rate=f.learning_rate,
                                                               schedule=f.schedule))
     policy = (rel / f.policy).resolve()
@@ -236,7 +240,8 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
              f"environments attacked (envelope × {cfg.file.envelope_scale:g}), {cfg.warmup} critic warm-up "
              f"iterations then {cfg.file.max_iterations} of finetuning at learning rate {cfg.file.learning_rate:g} "
              f"({cfg.file.schedule} schedule), "
-             f"initial action std {cfg.file.init_std:g}"
+             f"initial action std {cfg.file.init_std:g}, the task's pushes up to "
+             f"{cfg.train.task.max_push_force_n:g} N ({cfg.file.push_force_scale:g} × the robot's bound)"
              + (f", anchored to the start policy on the unattacked environments (coef {cfg.file.anchor_coef:g})"
                 if cfg.file.anchor_coef > 0 else "") + ".\n")
     card.write_text(text)

@@ -164,6 +164,25 @@ def test_robustify_finetunes_at_its_own_learning_rate_and_schedule(tmp_path):
             load_robustify_config(tmp_path / "robust.toml")
 
 
+def test_robustify_can_push_harder_than_the_robots_bound(tmp_path):
+    from deploy.training.robustify import RobustifyEnv, load_robustify_config
+
+    plain = load_robustify_config(_robustify_file(tmp_path, ""))
+    assert plain.train.task.max_push_force_n == plain.train.robot.max_push_force_n == 25.0
+    cfg = load_robustify_config(_robustify_file(tmp_path, "push_force_scale = 1.5\nadversary_fraction = 0.0\n"),
+                                num_envs=256)
+    assert cfg.train.task.max_push_force_n == 37.5 and cfg.train.robot.max_push_force_n == 25.0
+    env = RobustifyEnv(cfg)
+    peak = 0.0
+    for _ in range(150):   # 3 s: every environment starts a push within its first 1.5 s
+        env.step(torch.zeros(256, 12))
+        peak = max(peak, float(np.linalg.norm(env.env.xfrc[:, env.env.built.base_body_id, :2], axis=1).max()))
+    assert 25.0 < peak <= 37.5
+    _robustify_file(tmp_path, "push_force_scale = -1.0\n")
+    with pytest.raises(ConfigError, match="push_force_scale"):
+        load_robustify_config(tmp_path / "robust.toml")
+
+
 def test_robustify_starts_from_the_exported_policy_and_attacks_only_its_share(tmp_path):
     from deploy.training.robustify import RobustifyEnv, load_robustify_config, warm_start_from_export
     from deploy.training.trainer import make_runner
