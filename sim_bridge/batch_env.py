@@ -82,6 +82,7 @@ class TaskConfig:
     lin_vel_y: tuple[float, float] = (-1.0, 1.0)  # m/s
     ang_vel_z: tuple[float, float] = (-1.0, 1.0)  # rad/s
     resampling_time_s: float = 10.0
+    zero_command_below: float = 0.2  # m/s: a drawn xy command shorter than this becomes 0 (legged_gym's)
     rewards: RewardScales = field(default_factory=RewardScales)
     tracking_sigma: float = 0.25
     only_positive_rewards: bool = True
@@ -107,6 +108,7 @@ class TaskConfig:
                   "episode_length_s": self.episode_length_s > 0, "resampling_time_s": self.resampling_time_s > 0,
                   "push_interval_s": self.push_interval_s > 0, "push_force_interval_s": self.push_force_interval_s > 0,
                   "push_force_duration_s": 0 <= self.push_force_duration_s[0] <= self.push_force_duration_s[1],
+                  "zero_command_below": self.zero_command_below >= 0,
                   "tracking_sigma": self.tracking_sigma > 0,
                   "soft_dof_pos_limit": 0 < self.soft_dof_pos_limit <= 1,
                   "max_push_force_n": self.max_push_force_n >= 0, "fall_tilt_deg": 0 <= self.fall_tilt_deg < 180}
@@ -287,7 +289,7 @@ class BatchEnv:
         t, k = self.task, len(ids)
         cmd = np.stack([self.rng.uniform(*t.lin_vel_x, k), self.rng.uniform(*t.lin_vel_y, k),
                         self.rng.uniform(*t.ang_vel_z, k)], axis=1)
-        cmd[:, :2] *= (np.linalg.norm(cmd[:, :2], axis=1) > 0.2)[:, None]  # legged_gym: tiny commands are 0
+        cmd[:, :2] *= (np.linalg.norm(cmd[:, :2], axis=1) > t.zero_command_below)[:, None]
         self.commands[ids] = cmd
 
     def _force_interval(self, k: int) -> np.ndarray:

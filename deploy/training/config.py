@@ -148,7 +148,8 @@ class TrainConfig:
 
 def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
     """Load a training config and its robot file. `overrides` replace top-level values (seed, run_dir,
-    export_dir) or runner values (max_iterations), and `num_envs` the task's, re-validated."""
+    export_dir) or runner values (max_iterations), `num_envs` the task's, and `task` (a mapping) any task values,
+    all re-validated."""
     path = Path(path).resolve()
     try:
         with path.open("rb") as fh:
@@ -157,6 +158,8 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
         raise ConfigError(f"{path}: no such training config") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    if overrides.get("task"):   # a finetune's task values (robustify), over the file's
+        raw["task"] = {**raw.get("task", {}), **overrides["task"]}
     if "max_push_force_n" in raw.get("task", {}):
         raise ConfigError(f"{path} [task] max_push_force_n: the push bound is the robot file's max_push_force_n; "
                           "remove it here")

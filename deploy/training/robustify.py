@@ -75,6 +75,7 @@ class RobustifyConfig:
     policy_contract: Path
     adversary: AdversaryContract
     checkpoint: Path | None
+    task_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)  # the file's [task] table
 
     @property
     def warmup(self) -> int:
@@ -83,7 +84,8 @@ class RobustifyConfig:
 
 def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig:
     """`overrides`: adversary, policy, checkpoint (paths), adversary_fraction, anchor_coef, max_iterations, seed,
-    run_dir, export_dir, num_envs."""
+    run_dir, export_dir, num_envs. The file's optional [task] table replaces training-task values for the finetune
+    (its commands, say); the push bound only through push_force_scale."""
     path = Path(path).resolve()
     try:
         raw = tomllib.loads(path.read_text())
@@ -97,11 +99,21 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     for key in ("adversary_fraction", "anchor_coef", "max_iterations", "seed"):
         if overrides.get(key) is not None:
             raw[key] = overrides[key]
+    task_table = raw.pop("task", {})
+    if not isinstance(task_table, dict):
+        raise ConfigError(f"{path} task: expected a [task] table of the training task's values, got {task_table!r}")
+    if "max_push_force_n" in task_table:
+        raise ConfigError(f"{path} [task] max_push_force_n: the push bound is the robot file's; finetune beyond it "
+                          "with push_force_scale")
     f: _RobustifyFile = build(_RobustifyFile, raw, str(path))
     rel = path.parent
     warmup = 0 if f.checkpoint else f.critic_warmup_iterations
-    train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir, export_dir=rel / f.export_dir,
-                              max_iterations=warmup + f.max_iterations, num_envs=overrides.get("num_envs"))
+    try:
+        train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir,
+                                  export_dir=rel / f.export_dir, max_iterations=warmup + f.max_iterations,
+                                  num_envs=overrides.get("num_envs"), task=task_table)
+    except ConfigError as exc:
+        raise ConfigError(f"{path} (with its [task] over {f.train_config}): {exc}") from None
     # A finetune may push harder than the robot's bound, for a margin at the bound; the bound itself (the
     # robot file's, what the evaluations push with) is unchanged.
     task = dataclasses.replace(train.task, max_push_force_n=f.push_force_scale * train.robot.max_push_force_n)
@@ -118,7 +130,7 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     if checkpoint is not None and not checkpoint.is_file():
         raise ConfigError(f"{path} checkpoint: no such file {checkpoint}")
     return RobustifyConfig(path=path, file=f, train=train, policy_contract=policy, adversary=adversary,
-                           checkpoint=checkpoint)
+                           checkpoint=checkpoint, task_overrides=task_table)
 
 
 class RobustifyEnv(RslVecEnv):
@@ -244,5 +256,8 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
              f"{cfg.train.task.max_push_force_n:g} N ({cfg.file.push_force_scale:g} × the robot's bound)"
              + (f", anchored to the start policy on the unattacked environments (coef {cfg.file.anchor_coef:g})"
                 if cfg.file.anchor_coef > 0 else "") + ".\n")
+    if cfg.task_overrides:
+        text += ("The finetune's task differs from the training config's in: "
+                 + ", ".join(f"`{k} = {v}`" for k, v in cfg.task_overrides.items()) + ".\n")
     card.write_text(text)
     return written

@@ -291,3 +291,20 @@ def test_the_anchor_gradient_is_that_of_its_loss_on_unattacked_samples_and_skips
         p.requires_grad_(False)
     alg.optimizer.zero_grad()
     assert alg.actor.lin.weight.grad is None
+
+
+def test_robustify_task_table_replaces_the_training_tasks_values(tmp_path):
+    from deploy.training.robustify import load_robustify_config
+
+    table = "[task]\nlin_vel_x = [-0.5, 0.5]\nzero_command_below = 0.0\n"
+    cfg = load_robustify_config(_robustify_file(tmp_path, table))
+    assert cfg.train.task.lin_vel_x == (-0.5, 0.5) and cfg.train.task.zero_command_below == 0.0
+    assert cfg.train.task.lin_vel_y == (-1.0, 1.0) and cfg.task_overrides == {"lin_vel_x": [-0.5, 0.5],
+                                                                              "zero_command_below": 0.0}
+    for bad, key in (("[task]\nmax_push_force_n = 50.0\n", "push_force_scale"),
+                     ("[task]\nlin_vel_q = 1.0\n", "lin_vel_q"),
+                     ("[task]\nzero_command_below = -1.0\n", "zero_command_below")):
+        _robustify_file(tmp_path, bad)
+        with pytest.raises(ConfigError, match=key) as err:
+            load_robustify_config(tmp_path / "robust.toml")
+        assert "robust.toml" in str(err.value)

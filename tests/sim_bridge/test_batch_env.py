@@ -171,3 +171,15 @@ def test_skipping_the_sensors_on_all_but_the_last_substep_changes_nothing() -> N
         np.testing.assert_array_equal(skipping.sensordata, every.sensordata)
         contacts += int(np.count_nonzero(every.sensordata[:, every._feet_adr]))
     assert contacts > 0  # the feet touched the floor, so the compared readings were not all zero
+
+
+@pytest.mark.parametrize("below", [0.2, 0.0])
+def test_short_xy_commands_become_zero_below_the_threshold(below: float) -> None:
+    env = make(dataclasses.replace(QUIET, num_envs=2048, lin_vel_x=(-0.3, 0.3), lin_vel_y=(-0.3, 0.3),
+                                   zero_command_below=below))
+    env._resample_commands(np.arange(env.num_envs))
+    norm = np.linalg.norm(env.commands[:, :2], axis=1)
+    assert np.all((norm == 0) | (norm > below))
+    # A disc of radius 0.2 is 35 % of this square: legged_gym's 0.2 zeroes that share, 0 keeps every short command
+    zeroed = np.mean(norm == 0)
+    assert 0.3 < zeroed < 0.4 if below else zeroed == 0 and 0.3 < np.mean(norm < 0.2) < 0.4
