@@ -239,7 +239,13 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
     says it was robustified, against what and from what."""
     from deploy.training.export import CARD, export_checkpoint, relative_to_cwd
 
-    written = export_checkpoint(cfg.train, checkpoint)
+    # The contract names the commands the policy is deployed for: its start policy's, not a finetune's narrower
+    # [task] draw; the finetuned policy is measured over those (eval-policy's tracking grid spans them).
+    start = load_contract(cfg.policy_contract, cfg.train.robot.joint_names,
+                          cfg.train.task.decimation * cfg.train.robot.model.physics_dt_s).command_ranges
+    deployed = dataclasses.replace(cfg.train, task=dataclasses.replace(cfg.train.task, **{
+        k: tuple(start[k]) for k in ("lin_vel_x", "lin_vel_y", "ang_vel_z")}))
+    written = export_checkpoint(deployed, checkpoint)
     card = cfg.train.export_dir / CARD
     config = relative_to_cwd(cfg.path)
     lines = card.read_text().splitlines()
@@ -258,6 +264,7 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
                 if cfg.file.anchor_coef > 0 else "") + ".\n")
     if cfg.task_overrides:
         text += ("The finetune's task differs from the training config's in: "
-                 + ", ".join(f"`{k} = {v}`" for k, v in cfg.task_overrides.items()) + ".\n")
+                 + ", ".join(f"`{k} = {v}`" for k, v in cfg.task_overrides.items()) + "; the contract keeps the "
+                 "start policy's command ranges (" + ", ".join(f"{k} {list(v)}" for k, v in start.items()) + ").\n")
     card.write_text(text)
     return written

@@ -308,3 +308,21 @@ def test_robustify_task_table_replaces_the_training_tasks_values(tmp_path):
         with pytest.raises(ConfigError, match=key) as err:
             load_robustify_config(tmp_path / "robust.toml")
         assert "robust.toml" in str(err.value)
+
+
+def test_a_finetune_on_narrower_commands_keeps_the_start_policys_command_ranges(tmp_path):
+    """The [task] table narrows what the finetune draws; the exported contract still names the commands the start
+    policy is deployed for, so the daemon does not clamp an operator's 1 m/s to the finetune's 0.5."""
+    from deploy.contract import load_contract
+    from deploy.training.robustify import export_robust, load_robustify_config, robustify
+
+    table = "critic_warmup_iterations = 0\n[task]\nlin_vel_x = [-0.5, 0.5]\nlin_vel_y = [-0.25, 0.25]\n"
+    cfg = load_robustify_config(_robustify_file(tmp_path, table), num_envs=16)
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=1))
+    result = robustify(cfg, progress=False)
+    written = export_robust(cfg, result.checkpoint)
+    a1 = load_contract(Path("configs/policies/a1_flat/policy.toml"), cfg.train.robot.joint_names, 0.02)
+    out = load_contract(written["torchscript"], cfg.train.robot.joint_names, 0.02)
+    assert cfg.train.task.lin_vel_x == (-0.5, 0.5)
+    assert out.command_ranges == a1.command_ranges and out.command_ranges["lin_vel_x"] == (-1.0, 1.0)
+    assert "keeps the start policy's command ranges" in (cfg.train.export_dir / "CARD.md").read_text()

@@ -34,10 +34,14 @@ def test_a_committed_adversary_loads_reproduces_and_is_small(path: Path):
 
 @pytest.mark.parametrize("robot", sorted(RUN_CONFIG))
 def test_the_paper_setting_adversary_fells_its_robot_walking_forward(robot: str):
-    """At 0.4 m/s forward (what it was trained on) it fells the robot well inside the 10 s episode, every trial."""
+    """At 0.4 m/s forward (what it was trained on) it fells the policy it was trained against well inside the 10 s
+    episode, every trial."""
     adversary = ROOT / "configs" / "adversaries" / f"{robot}_base_force_forward" / "adversary.toml"
-    trained = tomllib.loads((ROOT / "configs" / "attack" / f"{robot}_base_force_forward.toml").read_text())["task"]
+    attack = ROOT / "configs" / "attack" / f"{robot}_base_force_forward.toml"
+    raw = tomllib.loads(attack.read_text())
+    trained = raw["task"]
     assert trained["lin_vel_x"] == [0.4, 0.4] and trained["lin_vel_y"] == trained["ang_vel_z"] == [0.0, 0.0]
-    cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot], estimator="truth")
+    cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot], policy=str((attack.parent / raw["policy"]).resolve()),
+                          estimator="truth")
     r = run_campaign(cfg, str(adversary), CampaignSettings(trials=3, episode_s=5.0, seed=5, command=(0.4, 0.0, 0.0)))
     assert r["falls"] == 3 and r["time_to_fall_mean_s"] < 3.0, r
