@@ -40,12 +40,12 @@ def main() -> None:
     locokit(*rob, *(("--max-iterations", 5) if args.quick else ()), log=log)
     robust = str(robust_dir / "policy.toml")
     before_after = {}
-    for label, policy in (("before", r["policy"]), ("after", robust)):
+    for label, policy in (("before", None), ("after", robust)):
         res = campaign(r["run"], str(stage1), trials, out / f"stage1_{label}.json", log=log, policy=policy)
         force_pos = shrink(r["run"], policy, +1, args.shrink_trials, out / f"shrink_pos_{label}.json", log)
         force_neg = shrink(r["run"], policy, -1, args.shrink_trials, out / f"shrink_neg_{label}.json", log)
         ev = out / f"tracking_{label}.json"
-        locokit("eval-policy", "--config", r["run"], "--policy", policy, "--suite", "tracking",
+        locokit("eval-policy", "--config", r["run"], *(("--policy", policy) if policy else ()), "--suite", "tracking",
                 "--jobs", 2, "--json", ev, log=log)
         tracking = json.loads(ev.read_text())["tracking"]
         before_after[label] = {"stage1_fall_rate": res["fall_rate"],

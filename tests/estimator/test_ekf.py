@@ -183,7 +183,7 @@ def test_estimator_choice_and_bad_estimator_config_are_refused_before_the_robot_
     bad.mkdir()
     (bad / "a1.toml").write_text(robot.replace("off_force_n = 7.5", "off_force_n = 70.0"))
     run = tmp_path / "run.toml"
-    run.write_text(A1.read_text().replace('policy = "policies/a1_flat_push/policy.toml"', 'policy = ""'))
+    run.write_text(A1.read_text().replace('policy = "policies/a1_flat/policy.toml"', 'policy = ""'))
     with pytest.raises(ConfigError, match="off_force_n"):
         load_run_config(run)
 
