@@ -28,7 +28,7 @@ from attacker.adversary import AdversaryNetwork
 from attacker.adversary_contract import AdversaryContract, load_adversary_contract
 from bus.errors import ConfigError, ContractError
 from bus.records import build
-from deploy.contract import load_contract
+from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
 from deploy.training.config import TrainConfig, load_train_config
@@ -72,7 +72,7 @@ class RobustifyConfig:
     path: Path
     file: _RobustifyFile
     train: TrainConfig           # the policy's config, with this run's seed, directories and iterations
-    policy_contract: Path
+    policy_contract: PolicyContract  # the start policy's, loaded and checked once (as an adversary config's)
     adversary: AdversaryContract
     checkpoint: Path | None
     task_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)  # the file's [task] table
@@ -120,8 +120,8 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     train = dataclasses.replace(train, name=f.name, task=task,
                                 algorithm=dataclasses.replace(train.algorithm, learning_rate=f.learning_rate,
                                                               schedule=f.schedule))
-    policy = (rel / f.policy).resolve()
-    load_contract(policy, train.robot.joint_names, train.task.decimation * train.robot.model.physics_dt_s)
+    policy = load_contract((rel / f.policy).resolve(), train.robot.joint_names,
+                           train.task.decimation * train.robot.model.physics_dt_s)
     adversary = load_adversary_contract((rel / f.adversary).resolve())
     if adversary.joint_names and set(adversary.joint_names) != set(train.robot.joint_names):
         raise ContractError(f"{adversary.path}: its joints {list(adversary.joint_names)} are not the robot's "
@@ -191,8 +191,7 @@ def warm_start_from_export(cfg: RobustifyConfig):
         if cfg.checkpoint is not None:
             runner.load(str(cfg.checkpoint), load_cfg={"actor": True, "critic": True, "optimizer": False})
         else:
-            contract = load_contract(cfg.policy_contract, cfg.train.robot.joint_names,
-                                     cfg.train.task.decimation * cfg.train.robot.model.physics_dt_s)
+            contract = cfg.policy_contract
             if contract.format != "torchscript":
                 raise ConfigError(f"{cfg.path} policy: expected a TorchScript policy's contract, got {contract.format}")
             with warnings.catch_warnings():
@@ -230,7 +229,7 @@ def robustify(cfg: RobustifyConfig, *, progress: bool = True):
 
     return train(cfg.train, progress=progress, env=env, warm_start=warm_start,
                  actor_frozen_until=cfg.warmup,
-                 infos={"robustify": {"adversary": str(cfg.adversary.path), "policy": str(cfg.policy_contract),
+                 infos={"robustify": {"adversary": str(cfg.adversary.path), "policy": str(cfg.policy_contract.path),
                                       "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}})
 
 
@@ -241,8 +240,7 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
 
     # The contract names the commands the policy is deployed for: its start policy's, not a finetune's narrower
     # [task] draw; the finetuned policy is measured over those (eval-policy's tracking grid spans them).
-    start = load_contract(cfg.policy_contract, cfg.train.robot.joint_names,
-                          cfg.train.task.decimation * cfg.train.robot.model.physics_dt_s).command_ranges
+    start = cfg.policy_contract.command_ranges
     deployed = dataclasses.replace(cfg.train, task=dataclasses.replace(cfg.train.task, **{
         k: tuple(start[k]) for k in ("lin_vel_x", "lin_vel_y", "ang_vel_z")}))
     written = export_checkpoint(deployed, checkpoint)
@@ -253,7 +251,8 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
     lines[first] = (f"Finetuned and exported by `locokit robustify --config {config}` (seed {cfg.file.seed}), on the "
                      f"task, rewards and PPO of `{relative_to_cwd(cfg.train.path)}`.")
     text = "\n".join(lines) + "\n"
-    text += (f"\nRobustified from `{cfg.policy_contract.name}` in `{cfg.policy_contract.parent.name}` against "
+    start_file = cfg.policy_contract.path
+    text += (f"\nRobustified from `{start_file.name}` in `{start_file.parent.name}` against "
              f"`{cfg.adversary.path.parent.name}/{cfg.adversary.path.name}`: {cfg.file.adversary_fraction:.0%} of the "
              f"environments attacked (envelope × {cfg.file.envelope_scale:g}), {cfg.warmup} critic warm-up "
              f"iterations then {cfg.file.max_iterations} of finetuning at learning rate {cfg.file.learning_rate:g} "
