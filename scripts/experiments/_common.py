@@ -28,13 +28,24 @@ ROBOTS = {
                  "adversary": "configs/adversaries/anymal_c_base_force/adversary.toml",
                  "attack_forward": "configs/attack/anymal_c_base_force_forward.toml",
                  "adversary_forward": "configs/adversaries/anymal_c_base_force_forward/adversary.toml",
-                 "train": "configs/train/anymal_c_flat.toml", "policy": "configs/policies/anymal_c_flat/policy.toml"},
+                 "train": "configs/train/anymal_c_flat.toml", "policy": "configs/policies/anymal_c_flat/policy.toml",
+                 "push_policy": "configs/policies/anymal_c_flat_push/policy.toml",
+                 "attack_forward_push": "configs/attack/anymal_c_push_base_force_forward.toml",
+                 "adversary_forward_push": "configs/adversaries/anymal_c_push_base_force_forward/adversary.toml"},
     "a1": {"run": "configs/a1_sim.toml", "attack": "configs/attack/a1_base_force.toml",
            "adversary": "configs/adversaries/a1_base_force/adversary.toml",
            "attack_forward": "configs/attack/a1_base_force_forward.toml",
            "adversary_forward": "configs/adversaries/a1_base_force_forward/adversary.toml",
-           "train": "configs/train/a1_flat.toml", "policy": "configs/policies/a1_flat/policy.toml"},
+           "train": "configs/train/a1_flat.toml", "policy": "configs/policies/a1_flat/policy.toml",
+           "push_policy": "configs/policies/a1_flat_push/policy.toml",
+           "attack_forward_push": "configs/attack/a1_push_base_force_forward.toml",
+           "adversary_forward_push": "configs/adversaries/a1_push_base_force_forward/adversary.toml"},
 }
+
+# The experiments stand on the trained policies (anymal_c_flat, a1_flat): their adversaries were trained against
+# them (each attack config's `policy`). The run configs name the push-finetuned defaults (docs/training.md), so every
+# campaign is given its robot's trained policy explicitly unless it names another.
+POLICY_OF_RUN = {r["run"]: r["policy"] for r in ROBOTS.values()}
 
 
 def parser(description: str) -> argparse.ArgumentParser:
@@ -60,7 +71,7 @@ def campaign(run_config: str, attack: str, trials: int, json_path: Path, *, log:
              policy: str | None = None, extra: tuple[str, ...] = ()) -> dict[str, Any]:
     shown = json_path.relative_to(ROOT) if json_path.is_relative_to(ROOT) else json_path   # a card quotes it
     args = ["campaign", "--config", run_config, "--attack", attack, "--trials", trials, "--json", shown, *extra]
-    if policy:
+    if policy := policy or POLICY_OF_RUN.get(run_config):
         args += ["--policy", policy]
     locokit(*args, log=log)
     return json.loads(json_path.read_text())

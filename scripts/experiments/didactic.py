@@ -1,11 +1,11 @@
 """The paper's didactic stages: attack with y-force ≥ 0 only → robustify → re-attack with both signs.
 
 Stage 1 trains an adversary whose base force y may only be ≥ 0 (configs/attack/<robot>_didactic_y_positive.toml)
-against the default policy. Stage 2 finetunes the policy with 5 % of its environments under that adversary
-(configs/robustify/<robot>_didactic.toml) and measures, before and after: the stage-1 adversary's fall rate, the
-smallest constant +y and −y base force that makes the robot fall (campaign --shrink over `constant`), and the
-command-tracking error (eval-policy's tracking grid). Stage 3 trains a new adversary with both signs against the
-finetuned policy and reports its fall rate, whatever it is.
+against the trained policy (anymal_c_flat, a1_flat). Stage 2 finetunes the policy with 5 % of its environments under
+that adversary (configs/robustify/<robot>_didactic.toml) and measures, before and after: the stage-1 adversary's
+fall rate, the smallest constant +y and −y base force that makes the robot fall (campaign --shrink over `constant`),
+and the command-tracking error (eval-policy's tracking grid). Stage 3 trains a new adversary with both signs against
+the finetuned policy and reports its fall rate, whatever it is.
 
     python scripts/experiments/didactic.py --robot anymal_c
 """
@@ -17,7 +17,7 @@ import json
 from _common import ROBOTS, RUNS, campaign, fmt, locokit, parser, train_adversary, write
 
 
-def shrink(run: str, policy: str | None, sign: int, trials: int, path, log) -> float | None:
+def shrink(run: str, policy: str, sign: int, trials: int, path, log) -> float | None:
     """The smallest constant base force along ±y (as a fraction of the envelope's limit) that fells the robot."""
     extra = ("--set", f"base_force=0,{sign * 1000.0:g},0", "--shrink", "--scale", "1.5")
     res = campaign(run, "constant", trials, path, log=log, policy=policy, extra=extra)
@@ -40,12 +40,12 @@ def main() -> None:
     locokit(*rob, *(("--max-iterations", 5) if args.quick else ()), log=log)
     robust = str(robust_dir / "policy.toml")
     before_after = {}
-    for label, policy in (("before", None), ("after", robust)):
+    for label, policy in (("before", r["policy"]), ("after", robust)):
         res = campaign(r["run"], str(stage1), trials, out / f"stage1_{label}.json", log=log, policy=policy)
         force_pos = shrink(r["run"], policy, +1, args.shrink_trials, out / f"shrink_pos_{label}.json", log)
         force_neg = shrink(r["run"], policy, -1, args.shrink_trials, out / f"shrink_neg_{label}.json", log)
         ev = out / f"tracking_{label}.json"
-        locokit("eval-policy", "--config", r["run"], *(("--policy", policy) if policy else ()), "--suite", "tracking",
+        locokit("eval-policy", "--config", r["run"], "--policy", policy, "--suite", "tracking",
                 "--jobs", 2, "--json", ev, log=log)
         tracking = json.loads(ev.read_text())["tracking"]
         before_after[label] = {"stage1_fall_rate": res["fall_rate"],

@@ -3,11 +3,16 @@
     python scripts/experiments/st_vs_learned.py --robot anymal_c            # the committed adversary
     python scripts/experiments/st_vs_learned.py --robot anymal_c --train    # train it again first
     python scripts/experiments/st_vs_learned.py --robot anymal_c --forward  # the paper's setting: 0.4 m/s forward
+    python scripts/experiments/st_vs_learned.py --robot anymal_c --forward --push-policy   # on the default policy
 
 Without --forward every trial walks a random command within ±0.5 (m/s, m/s, rad/s), and the adversary is the one
 trained on such commands. With --forward every trial walks 0.4 m/s forward, the paper's didactic experiment, where
 its learned adversary felled the robot in 100 % of 1000 trials and ST1–ST4 in none, and the adversary is the one
 trained in that setting (configs/attack/<robot>_base_force_forward.toml).
+
+The trials run the trained policy (anymal_c_flat, a1_flat), which those adversaries were trained against. With
+--push-policy (with --forward) they run the run configs' default, the push-finetuned policy (docs/training.md), against
+the adversary trained against it in the same setting (configs/attack/<robot>_push_base_force_forward.toml).
 """
 
 from __future__ import annotations
@@ -24,14 +29,19 @@ def main() -> None:
     p.add_argument("--train", action="store_true", help="train the adversary from scratch instead of the committed one")
     p.add_argument("--forward", action="store_true", help=f"every trial walks {PAPER_COMMAND} (the paper's setting) "
                    "against the adversary trained on it")
+    p.add_argument("--push-policy", action="store_true", help="with --forward: trials on the push-finetuned default "
+                   "policy against the adversary trained against it")
     args = p.parse_args()
+    if args.push_policy and not args.forward:
+        p.error("--push-policy needs --forward: its adversary was trained in the paper's forward setting")
     r, log, data, rows = ROBOTS[args.robot], [], {}, []
     trials = 100 if args.quick else args.trials
-    name = f"st_vs_learned_{args.robot}" + ("_forward" if args.forward else "")
-    adversary = r["adversary_forward" if args.forward else "adversary"]
+    setting = ("_forward" if args.forward else "") + ("_push" if args.push_policy else "")
+    name = f"st_vs_learned_{args.robot}{setting}"
+    policy = r["push_policy" if args.push_policy else "policy"]
+    adversary = r[f"adversary{setting}"]
     if args.train or args.quick:
-        adversary = str(train_adversary(r["attack_forward" if args.forward else "attack"], name, log=log,
-                                        quick=args.quick))
+        adversary = str(train_adversary(r[f"attack{setting}"], name, log=log, quick=args.quick))
     extra = ("--command", PAPER_COMMAND) if args.forward else ()
     out = RUNS / name
     out.mkdir(parents=True, exist_ok=True)
@@ -40,7 +50,8 @@ def main() -> None:
         card = ()   # the committed adversary's card gets this campaign as its evaluation
         if source == adversary and not (args.train or args.quick):
             card = ("--card", str(Path(adversary).with_name("CARD.md")))
-        res = campaign(r["run"], source, trials, out / f"{label.split()[0]}.json", log=log, extra=extra + card)
+        res = campaign(r["run"], source, trials, out / f"{label.split()[0]}.json", log=log, policy=policy,
+                       extra=extra + card)
         data[label] = {k: v for k, v in res.items() if k != "results"}
         rows.append([label, f"{res['falls']} / {res['trials']}", f"{res['fall_rate']:.1%}",
                      fmt(res["time_to_fall_mean_s"]), fmt(res["time_to_fall_min_s"]),
@@ -49,11 +60,12 @@ def main() -> None:
               "trial meets the attack at another moment of the gait" if args.forward
               else "walk a random command within ±0.5 for 0.5 s")
     write(name, f"Standard tests against the learned adversary ({args.robot}"
-          + (", 0.4 m/s forward" if args.forward else "") + ")",
+          + (", 0.4 m/s forward" if args.forward else "") + f", policy `{Path(policy).parent.name}`)",
           ["attack", "falls", "fall rate", "time to fall, mean (s)", "min (s)", "watchdog caught ≥ 0.1 s before"],
           rows, log=log, data=data, quick=args.quick,
           notes=f"Each row: {trials} seeded lockstep episodes of `locokit campaign` ({walked}, arm the attack, 10 s), "
-          "base forces within the robot's envelope at the paper's change rate. Time to fall is from arming.")
+          "base forces within the robot's envelope at the paper's change rate. Time to fall is from arming. "
+          f"The robot runs `{Path(policy).parent.name}`, the policy the adversary was trained against.")
 
 
 if __name__ == "__main__":

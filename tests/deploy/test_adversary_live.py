@@ -13,6 +13,7 @@ from tests.deploy.processes import ROOT, Probe, locokit, stop, wait_for, write_c
 # saturated diagonal push, which a robot that has turned into it sometimes walks against for good (about 1 in 15
 # live runs of 73 s here, though it fells it in 20 of 20 lockstep runs at this twist).
 ADVERSARY = ROOT / "configs" / "adversaries" / "anymal_c_base_force" / "adversary.pt"
+TRAINED_AGAINST = ROOT / "configs" / "policies" / "anymal_c_flat" / "policy.toml"   # its attack config's `policy`
 STOPS = ("fall_predict", "tilt", "ang_rate")
 
 
@@ -24,8 +25,8 @@ def test_the_learned_adversary_over_the_bus_fells_the_robot_or_trips_the_watchdo
     # start-up beside a walking robot can delay the sim's frames past the watchdog's stale_sensors limit.
     attacker = locokit("attack", "--config", str(cfg), "--source", str(ADVERSARY), "--duration", "110")
     sim = locokit("sim", "--config", str(cfg), "--duration", "150")
-    daemon = locokit("run", "--config", str(cfg), "--duration", "140", "--twist", "0.3,0,0", "--watchdog", watchdog,
-                     "--quiet")
+    daemon = locokit("run", "--config", str(cfg), "--policy", str(TRAINED_AGAINST), "--duration", "140", "--twist",
+                     "0.3,0,0", "--watchdog", watchdog, "--quiet")
     probe = Probe(cfg)
     try:
         status, events = probe.watch("status", Status), probe.watch("events", Event)

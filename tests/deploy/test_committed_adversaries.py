@@ -20,7 +20,8 @@ RUN_CONFIG = {"a1": "a1_sim.toml", "anymal_c": "anymal_c_sim.toml"}
 
 def test_there_are_committed_adversaries_for_both_robots():
     names = {p.parent.name for p in ADVERSARIES}
-    assert {"a1_base_force", "anymal_c_base_force", "a1_base_force_forward", "anymal_c_base_force_forward"} <= names
+    assert {"a1_base_force", "anymal_c_base_force", "a1_base_force_forward", "anymal_c_base_force_forward",
+            "a1_push_base_force_forward", "anymal_c_push_base_force_forward"} <= names
 
 
 @pytest.mark.parametrize("path", ADVERSARIES, ids=lambda p: p.parent.name)
@@ -32,16 +33,23 @@ def test_a_committed_adversary_loads_reproduces_and_is_small(path: Path):
     assert (path.parent / "CARD.md").read_text().startswith(f"# {path.parent.name}: a learned adversary")
 
 
-@pytest.mark.parametrize("robot", sorted(RUN_CONFIG))
-def test_the_paper_setting_adversary_fells_its_robot_walking_forward(robot: str):
+# The paper-setting adversaries: against the trained policies, and against the push-finetuned defaults (which
+# resist longer: 1000 campaign trials fell them in 1.83 / 1.55 s (trained) and PUSH_TTF s (push-finetuned) on average).
+FORWARD = {"a1_base_force_forward": 3.0, "anymal_c_base_force_forward": 3.0,
+           "a1_push_base_force_forward": 5.0, "anymal_c_push_base_force_forward": 5.0}
+
+
+@pytest.mark.parametrize("name", sorted(FORWARD))
+def test_the_paper_setting_adversary_fells_its_robot_walking_forward(name: str):
     """At 0.4 m/s forward (what it was trained on) it fells the policy it was trained against well inside the 10 s
     episode, every trial."""
-    adversary = ROOT / "configs" / "adversaries" / f"{robot}_base_force_forward" / "adversary.toml"
-    attack = ROOT / "configs" / "attack" / f"{robot}_base_force_forward.toml"
+    robot = "anymal_c" if name.startswith("anymal_c") else "a1"
+    adversary = ROOT / "configs" / "adversaries" / name / "adversary.toml"
+    attack = ROOT / "configs" / "attack" / f"{name}.toml"
     raw = tomllib.loads(attack.read_text())
     trained = raw["task"]
     assert trained["lin_vel_x"] == [0.4, 0.4] and trained["lin_vel_y"] == trained["ang_vel_z"] == [0.0, 0.0]
     cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot], policy=str((attack.parent / raw["policy"]).resolve()),
                           estimator="truth")
-    r = run_campaign(cfg, str(adversary), CampaignSettings(trials=3, episode_s=5.0, seed=5, command=(0.4, 0.0, 0.0)))
-    assert r["falls"] == 3 and r["time_to_fall_mean_s"] < 3.0, r
+    r = run_campaign(cfg, str(adversary), CampaignSettings(trials=3, episode_s=8.0, seed=5, command=(0.4, 0.0, 0.0)))
+    assert r["falls"] == 3 and r["time_to_fall_mean_s"] < FORWARD[name], r

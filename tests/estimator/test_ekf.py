@@ -181,9 +181,12 @@ def test_estimator_choice_and_bad_estimator_config_are_refused_before_the_robot_
     robot = (A1.parent / "robots" / "a1.toml").read_text()
     bad = tmp_path / "robots"
     bad.mkdir()
-    (bad / "a1.toml").write_text(robot.replace("off_force_n = 7.5", "off_force_n = 70.0"))
+    assert "off_force_n = 10.0" in robot
+    (bad / "a1.toml").write_text(robot.replace("off_force_n = 10.0", "off_force_n = 70.0"))
     run = tmp_path / "run.toml"
-    run.write_text(A1.read_text().replace('policy = "policies/a1_flat/policy.toml"', 'policy = ""'))
+    text = A1.read_text()
+    assert 'policy = "policies/' in text
+    run.write_text(text.replace('policy = "policies/', 'policy = "" # '))
     with pytest.raises(ConfigError, match="off_force_n"):
         load_run_config(run)
 
