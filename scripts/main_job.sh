@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The main job on the embedded default, the A1 in MuJoCo, headless, walking its trained policy
+# The main job on the embedded default, the A1 in MuJoCo, headless, walking its default policy
 # (configs/a1_sim.toml [daemon] policy) at 0.4 m/s forward:
 #   1. 20 s in lockstep (simulated time, one process);
 #   2. 20 s in real time: `locokit sim` and the daemon as two processes over Zenoh on loopback.
