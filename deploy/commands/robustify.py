@@ -14,7 +14,7 @@ def parser() -> argparse.ArgumentParser:
         description="Finetune a locomotion policy against a learned adversary (the paper's patch step): the policy's "
         "own task, rewards and PPO from its training config, the actor warm-started from the exported policy (and the "
         "critic from its training checkpoint if given, else fitted first with the actor frozen), a fraction of the "
-        "environments (default 5 %%) attacked by the frozen adversary through the envelope and the rest under the "
+        "environments (default 5 %) attacked by the frozen adversary through the envelope and the rest under the "
         "usual randomisation; then export it with its contract and a card. See docs/adversaries.md.",
     )
     p.add_argument("--config", required=True, type=Path, help="e.g. configs/robustify/anymal_c_base_force.toml")

@@ -33,8 +33,8 @@ def test_a_committed_adversary_loads_reproduces_and_is_small(path: Path):
     assert (path.parent / "CARD.md").read_text().startswith(f"# {path.parent.name}: a learned adversary")
 
 
-# The paper-setting adversaries: against the trained policies, and against the push-finetuned defaults (which
-# resist longer: 1000 campaign trials fell them in 1.83 / 1.55 s (trained) and PUSH_TTF s (push-finetuned) on average).
+# The paper-setting adversaries: against the trained policies, and against the push-finetuned defaults, which resist
+# longer (1000 campaign trials, mean time to fall ANYmal C / A1: 1.83 / 1.55 s trained, 3.08 / 3.98 s finetuned).
 FORWARD = {"a1_base_force_forward": 3.0, "anymal_c_base_force_forward": 3.0,
            "a1_push_base_force_forward": 5.0, "anymal_c_push_base_force_forward": 5.0}
 
