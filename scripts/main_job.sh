@@ -5,7 +5,8 @@
 #   2. 20 s in real time: `locokit sim` and the daemon as two processes over Zenoh on loopback.
 #   3. an attack, in lockstep: walk, arm the paper's ST3 (maximum pushes in random directions at
 #      0.5 Hz) at 5 s with the envelope scaled x4 (100 N on the A1, past what it is built to take),
-#      the watchdog stops the robot before it falls, the run is logged and the log summarised.
+#      the watchdog damps the robot before it falls (pushed that hard it may still go down after the damp),
+#      the run is logged and the log summarised.
 # Each prints what happened. Extra arguments go to the two walking `locokit run` calls and win over
 # these (e.g. --twist 0,0,0.5, or --mode stand).
 set -euo pipefail
