@@ -87,7 +87,7 @@ def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
         f"# {cfg.name}: {cfg.robot.name} on flat ground",
         "",
         f"Trained and exported by `locokit train-policy --config {config}` (seed {cfg.seed}); "
-        "`locokit eval-policy` wrote the evaluation below.",
+        "an evaluation section, once there is one, is written by `locokit eval-policy --card`.",
         "",
         "| | |", "| --- | --- |",
         f"| robot | `{cfg.robot_file.name}` ({cfg.robot.name}), push bound {cfg.robot.max_push_force_n:g} N |",

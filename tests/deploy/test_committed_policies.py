@@ -19,11 +19,19 @@ from deploy.policy_eval import command_trial
 RUNS = {"a1": Path("configs/a1_sim.toml"), "anymal_c": Path("configs/anymal_c_sim.toml")}
 
 
+FOLDERS = sorted(p for p in Path("configs/policies").iterdir() if p.is_dir())
+
+
 @pytest.mark.parametrize("robot", RUNS)
-def test_the_committed_policy_is_small_and_both_formats_agree(robot: str) -> None:
+def test_the_run_configs_name_a_committed_policy(robot: str) -> None:
     cfg = load_run_config(RUNS[robot])
     assert cfg.policy_path is not None, f"{RUNS[robot]} should run its committed policy"
-    folder = cfg.policy_path.parent
+    assert cfg.policy_path.parent.resolve() in [f.resolve() for f in FOLDERS]
+
+
+@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: p.name)
+def test_each_committed_policy_is_small_and_both_formats_agree(folder: Path) -> None:
+    cfg = load_run_config(RUNS["anymal_c" if folder.name.startswith("anymal_c") else "a1"])
     for f in ("policy.pt", "policy.onnx", "policy.toml", "policy_onnx.toml", "CARD.md"):
         assert (folder / f).is_file(), f
         assert (folder / f).stat().st_size < 1_000_000, f
