@@ -59,6 +59,18 @@ class SimSection:
 
 
 @dataclass(frozen=True, slots=True)
+class MirrorConfig:
+    """The robot's left-right mirror across its sagittal plane, for symmetric training (docs/training.md).
+
+    A joint's mirror image is its counterpart on the other side; joints rotating about the forward axis (hip
+    abduction) also change sign there. Joints on the mid-plane would be their own counterpart.
+    """
+
+    counterpart: dict[str, str]   # every joint -> the joint that mirrors it
+    negated: tuple[str, ...]      # joints whose angle changes sign in the mirror
+
+
+@dataclass(frozen=True, slots=True)
 class RobotConfig:
     name: str
     joint_names: tuple[str, ...]
@@ -75,6 +87,7 @@ class RobotConfig:
     watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)  # the rules' thresholds (docs/safety.md)
     attack: EnvelopeConfig = field(default_factory=EnvelopeConfig)     # the attack envelope (docs/attacks.md)
     fall_tilt_deg: float = 60.0
+    mirror: MirrorConfig | None = None  # None: the robot cannot be trained with symmetry
 
     def __post_init__(self) -> None:
         if len(set(self.joint_names)) != len(self.joint_names):
@@ -89,6 +102,23 @@ class RobotConfig:
             raise ValueError(f"max_push_force_n: expected >= 0 N, got {self.max_push_force_n}")
         if not 0 < self.fall_tilt_deg < 180:
             raise ValueError(f"fall_tilt_deg: expected in (0, 180), got {self.fall_tilt_deg}")
+        if self.mirror is not None:
+            self._check_mirror(self.mirror)
+
+    def _check_mirror(self, m: MirrorConfig) -> None:
+        joints, c = set(self.joint_names), m.counterpart
+        if set(c) != joints or not set(c.values()) <= joints:
+            raise ValueError(f"mirror.counterpart: expected every joint of {list(self.joint_names)} once as a key "
+                             f"and a joint as its value, got {c}")
+        if bad := [j for j in c if c[c[j]] != j]:
+            raise ValueError(f"mirror.counterpart: a joint's counterpart must have it as its own; not so for {bad}")
+        if bad := [j for j in m.negated if j not in joints or c[j] not in m.negated]:
+            raise ValueError(f"mirror.negated: expected joints whose counterparts are negated too, got {bad}")
+        q0 = self.default_joint_angles
+        sign = {j: -1.0 if j in m.negated else 1.0 for j in joints}
+        if bad := [j for j in joints if abs(q0[c[j]] - sign[j] * q0[j]) > 1e-9]:
+            raise ValueError(f"mirror: the default pose is not its own mirror image at {bad} "
+                             f"(default_joint_angles {[q0[j] for j in bad]}, counterparts' {[q0[c[j]] for j in bad]})")
 
     def sim_config(self) -> SimConfig:
         s = self.sim

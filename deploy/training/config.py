@@ -93,6 +93,21 @@ class RunnerSection:
 
 
 @dataclass(frozen=True, slots=True)
+class SymmetrySection:
+    """rsl_rl's Symmetry extension (deploy/training/symmetry.py), by its argument names; needs the robot's [mirror]."""
+
+    use_data_augmentation: bool = True  # every mini-batch also holds its mirror image
+    use_mirror_loss: bool = False       # penalise the policy's disagreement with its mirror image
+    mirror_loss_coeff: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (self.use_data_augmentation or self.use_mirror_loss):
+            raise ValueError("expected use_data_augmentation or use_mirror_loss true; leave [symmetry] out for neither")
+        if not self.mirror_loss_coeff >= 0:
+            raise ValueError(f"mirror_loss_coeff: expected >= 0, got {self.mirror_loss_coeff}")
+
+
+@dataclass(frozen=True, slots=True)
 class _TrainFile:
     name: str
     robot: str
@@ -105,6 +120,7 @@ class _TrainFile:
     critic: CriticSection
     algorithm: AlgorithmSection
     num_threads: int = 2  # physics threads and torch threads (they never run at once)
+    symmetry: SymmetrySection | None = None  # None: no left-right symmetry
 
     def __post_init__(self) -> None:
         if self.num_threads < 1:
@@ -126,6 +142,7 @@ class TrainConfig:
     critic: CriticSection
     algorithm: AlgorithmSection
     num_threads: int
+    symmetry: SymmetrySection | None = None
 
     def rsl_rl_cfg(self) -> dict[str, Any]:
         """The runner config rsl_rl's OnPolicyRunner takes (actor and critic both read the "policy" group)."""
@@ -135,9 +152,14 @@ class TrainConfig:
             "obs_groups": {"actor": ["policy"], "critic": ["policy"]},
             "actor": to_builtin(self.actor),
             "critic": to_builtin(self.critic),
-            "algorithm": {**to_builtin(self.algorithm), "rnd_cfg": None, "symmetry_cfg": None},
+            "algorithm": {**to_builtin(self.algorithm), "rnd_cfg": None, "symmetry_cfg": self._symmetry_cfg()},
             "check_for_nan": True,
         }
+
+    def _symmetry_cfg(self) -> dict[str, Any] | None:
+        if self.symmetry is None:
+            return None
+        return {**to_builtin(self.symmetry), "data_augmentation_func": "deploy.training.symmetry:augment"}
 
     def resolved(self) -> dict[str, Any]:
         """Everything the run used, as plain data (written beside checkpoints and into the card)."""
@@ -148,8 +170,8 @@ class TrainConfig:
 
 def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
     """Load a training config and its robot file. `overrides` replace top-level values (seed, run_dir,
-    export_dir) or runner values (max_iterations), `num_envs` the task's, and `task` (a mapping) any task values,
-    all re-validated."""
+    export_dir) or runner values (max_iterations), `num_envs` the task's, `task` (a mapping) any task values, and
+    `symmetry` (a SymmetrySection or None) the file's, all re-validated."""
     path = Path(path).resolve()
     try:
         with path.open("rb") as fh:
@@ -174,6 +196,10 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
     f = build(_TrainFile, raw, str(path))
     robot_file = (path.parent / f.robot).resolve()
     robot = load_robot_config(robot_file)
+    symmetry = overrides.get("symmetry", f.symmetry)
+    if symmetry is not None and robot.mirror is None:
+        raise ConfigError(f"{path} [symmetry]: the robot file {robot_file} has no [mirror] section (each joint's "
+                          "left-right counterpart and the joints negated in the mirror; docs/training.md)")
     try:
         task = dataclasses.replace(f.task, max_push_force_n=robot.max_push_force_n)
     except ValueError as exc:
@@ -181,4 +207,4 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
     return TrainConfig(path=path, name=f.name, robot_file=robot_file, robot=robot, seed=f.seed,
                        run_dir=(path.parent / f.run_dir).resolve(), export_dir=(path.parent / f.export_dir).resolve(),
                        task=task, runner=f.runner, actor=f.actor, critic=f.critic, algorithm=f.algorithm,
-                       num_threads=f.num_threads)
+                       num_threads=f.num_threads, symmetry=symmetry)

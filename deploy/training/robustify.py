@@ -31,7 +31,7 @@ from bus.records import build
 from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
-from deploy.training.config import TrainConfig, load_train_config
+from deploy.training.config import SymmetrySection, TrainConfig, load_train_config
 from deploy.training.vec_env import RslVecEnv
 from sim_bridge.batch_env import BatchEnv
 
@@ -55,6 +55,7 @@ class _RobustifyFile:
     schedule: str = "adaptive"   # "fixed": finetune at learning_rate; "adaptive": rsl_rl moves it by the KL
     anchor_coef: float = 0.0     # > 0: hold the actor near its start on the unattacked envs (deploy/training/anchor)
     push_force_scale: float = 1.0  # the task's random pushes go up to this x the robot's max_push_force_n
+    symmetry: SymmetrySection | None = None  # [symmetry]: mirror the finetune's batches; else the train config's
 
     def __post_init__(self) -> None:
         checks = {"max_iterations": self.max_iterations >= 1,
@@ -108,10 +109,11 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     f: _RobustifyFile = build(_RobustifyFile, raw, str(path))
     rel = path.parent
     warmup = 0 if f.checkpoint else f.critic_warmup_iterations
+    symmetry = {"symmetry": f.symmetry} if f.symmetry is not None else {}
     try:
         train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir,
                                   export_dir=rel / f.export_dir, max_iterations=warmup + f.max_iterations,
-                                  num_envs=overrides.get("num_envs"), task=task_table)
+                                  num_envs=overrides.get("num_envs"), task=task_table, **symmetry)
     except ConfigError as exc:
         raise ConfigError(f"{path} (with its [task] over {f.train_config}): {exc}") from None
     # A finetune may push harder than the robot's bound, for a margin at the bound; the bound itself (the
@@ -233,6 +235,13 @@ def robustify(cfg: RobustifyConfig, *, progress: bool = True):
                                       "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}})
 
 
+def _symmetry_words(s: SymmetrySection) -> str:
+    words = ["mirrored samples in every mini-batch"] if s.use_data_augmentation else []
+    if s.use_mirror_loss:
+        words.append(f"mirror loss × {s.mirror_loss_coeff:g}")
+    return ", ".join(words)
+
+
 def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
     """The finetuned policy as a trained one is exported (TorchScript, ONNX, contracts, card), and the card
     says it was robustified, against what and from what."""
@@ -260,7 +269,9 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
              f"initial action std {cfg.file.init_std:g}, the task's pushes up to "
              f"{cfg.train.task.max_push_force_n:g} N ({cfg.file.push_force_scale:g} × the robot's bound)"
              + (f", anchored to the start policy on the unattacked environments (coef {cfg.file.anchor_coef:g})"
-                if cfg.file.anchor_coef > 0 else "") + ".\n")
+                if cfg.file.anchor_coef > 0 else "")
+             + (f", with left-right symmetry ({_symmetry_words(cfg.train.symmetry)})"
+                if cfg.train.symmetry is not None else "") + ".\n")
     if cfg.task_overrides:
         text += ("The finetune's task differs from the training config's in: "
                  + ", ".join(f"`{k} = {v}`" for k, v in cfg.task_overrides.items()) + "; the contract keeps the "

@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from bus.errors import ConfigError
 from deploy.training.config import TrainConfig
+from deploy.training.symmetry import JointMirror
 from deploy.training.vec_env import RslVecEnv
 from sim_bridge.batch_env import BatchEnv
 
@@ -127,6 +128,8 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.num_threads)
     env = env if env is not None else make_env(cfg)
+    if cfg.symmetry is not None:  # symmetry.augment reads it from the environment rsl_rl hands it
+        env.mirror = JointMirror.of(cfg.robot)
     runner, description = make_runner(cfg, env)
     if warm_start is not None and resume is None:
         warm_start(runner)
