@@ -3,8 +3,8 @@
 A robot mirrored across its sagittal plane is the same robot: a policy should answer a mirrored state with the
 mirrored action. rsl_rl appends the mirrored samples to every mini-batch (`use_data_augmentation`) and/or penalises
 the policy's disagreement with its own mirror image (`use_mirror_loss`); both call `augment` with the environment,
-which carries the robot's `JointMirror` as `mirror`. A weakness learned on one side (walking left, say) is then
-trained away with the other side's experience.
+which carries the robot's `JointMirror` as `mirror`. Each side then learns from the other's experience (in
+ANYmal C's push finetune that spread a leftward weakness to the right instead of curing it: docs/training.md).
 
 Mirroring maps y to -y: velocities along the forward and vertical axes and the forward component of gravity keep
 their sign, the lateral ones change it; angular velocity, a pseudo-vector, keeps its lateral component and changes
