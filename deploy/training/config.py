@@ -171,7 +171,7 @@ class TrainConfig:
 def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
     """Load a training config and its robot file. `overrides` replace top-level values (seed, run_dir,
     export_dir) or runner values (max_iterations), `num_envs` the task's, `task` (a mapping) any task values, and
-    `symmetry` (a SymmetrySection or None) the file's, all re-validated."""
+    `symmetry` (a SymmetrySection) the file's [symmetry], all re-validated."""
     path = Path(path).resolve()
     try:
         with path.open("rb") as fh:
@@ -196,7 +196,7 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
     f = build(_TrainFile, raw, str(path))
     robot_file = (path.parent / f.robot).resolve()
     robot = load_robot_config(robot_file)
-    symmetry = overrides.get("symmetry", f.symmetry)
+    symmetry = overrides.get("symmetry") or f.symmetry
     if symmetry is not None and robot.mirror is None:
         raise ConfigError(f"{path} [symmetry]: the robot file {robot_file} has no [mirror] section (each joint's "
                           "left-right counterpart and the joints negated in the mirror; docs/training.md)")

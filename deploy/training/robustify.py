@@ -109,11 +109,10 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     f: _RobustifyFile = build(_RobustifyFile, raw, str(path))
     rel = path.parent
     warmup = 0 if f.checkpoint else f.critic_warmup_iterations
-    symmetry = {"symmetry": f.symmetry} if f.symmetry is not None else {}
     try:
         train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir,
                                   export_dir=rel / f.export_dir, max_iterations=warmup + f.max_iterations,
-                                  num_envs=overrides.get("num_envs"), task=task_table, **symmetry)
+                                  num_envs=overrides.get("num_envs"), task=task_table, symmetry=f.symmetry)
     except ConfigError as exc:
         raise ConfigError(f"{path} (with its [task] over {f.train_config}): {exc}") from None
     # A finetune may push harder than the robot's bound, for a margin at the bound; the bound itself (the

@@ -17,10 +17,10 @@ from deploy.config import MirrorConfig, load_robot_config
 from deploy.training.config import SymmetrySection, load_train_config
 from deploy.training.symmetry import JointMirror, augment
 from deploy.training.trainer import train
-from sim_bridge.batch_env import BatchEnv, NoiseScales, TaskConfig
+from sim_bridge.batch_env import BatchEnv, NoiseScales
 from tests.deploy.test_training import smoke_config
 
-ROBOTS = {"a1": (20.0, 0.5, 0.25), "anymal_c": (80.0, 2.0, 0.5)}  # kp, kd, action_scale
+ROBOTS = ("a1", "anymal_c")
 
 
 def _mirror_state(env: BatchEnv, mirror: JointMirror) -> None:
@@ -40,11 +40,11 @@ def _mirror_state(env: BatchEnv, mirror: JointMirror) -> None:
 def mirror_drift(robot: str, mirror: JointMirror | None = None) -> float:
     """Largest gap (scaled observation units) between robot 1 and the mirror image of robot 0 over 0.6 s, both
     started from mirrored states, robot 1 under the mirrored actions; a spawn above the floor, so contacts too."""
-    cfg = load_robot_config(Path(f"configs/robots/{robot}.toml"))
-    kp, kd, scale = ROBOTS[robot]
-    task = TaskConfig(num_envs=2, kp=kp, kd=kd, action_scale=scale, noise=NoiseScales(enabled=False),
-                      push_robots=False, max_push_force_n=0.0, randomize_friction=False, randomize_base_mass=False,
-                      resampling_time_s=100.0)
+    trained = load_train_config(Path(f"configs/train/{robot}_flat.toml"))  # the robot's own gains and scales
+    cfg = trained.robot
+    task = dataclasses.replace(trained.task, num_envs=2, noise=NoiseScales(enabled=False), push_robots=False,
+                               max_push_force_n=0.0, randomize_friction=False, randomize_base_mass=False,
+                               resampling_time_s=100.0)
     env = BatchEnv(cfg.model, cfg.joint_names, cfg.default_joint_angles, task, seed=0, nthread=1)
     mirror = mirror or JointMirror.of(cfg)
     env.reset()
@@ -66,7 +66,7 @@ def mirror_drift(robot: str, mirror: JointMirror | None = None) -> float:
     return worst
 
 
-@pytest.mark.parametrize("robot", sorted(ROBOTS))
+@pytest.mark.parametrize("robot", ROBOTS)
 def test_the_mirrored_robot_answers_mirrored_actions_with_the_mirrored_observations(robot: str) -> None:
     """The robot file's [mirror] is the physics' own: MuJoCo keeps the two robots each other's mirror image
     (measured: A1 within 0.06, mostly its vertical speed, ANYmal C within 0.004). A mirror with the front
