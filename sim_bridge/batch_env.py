@@ -96,10 +96,12 @@ class TaskConfig:
     max_push_vel_xy: float = 1.0  # m/s: base xy velocity set to U(-max, max)
     # Force pushes: each environment on its own clock; a horizontal force of U(0, max) N in a random world
     # direction on the base body, held U(push_force_duration_s) seconds (from impacts to the paper's constant
-    # pushes), the next one U(0.5, 1.5) x push_force_interval_s after it ends.
+    # pushes), the next one U(0.5, 1.5) x push_force_interval_s after it ends, or, with probability
+    # push_force_chain, at once: the force switches with no gap, as the paper's 0.5 Hz pushes (ST2) switch.
     max_push_force_n: float = 25.0
     push_force_duration_s: tuple[float, float] = (0.2, 0.2)
     push_force_interval_s: float = 5.0
+    push_force_chain: float = 0.0
     reset_base_vel: float = 0.5  # legged_gym: base linear and angular velocity U(-0.5, 0.5) at reset
     fall_tilt_deg: float = 0.0  # > 0: an episode also ends when the base tilts beyond this (the daemon's fall); 0 off
 
@@ -108,6 +110,7 @@ class TaskConfig:
                   "episode_length_s": self.episode_length_s > 0, "resampling_time_s": self.resampling_time_s > 0,
                   "push_interval_s": self.push_interval_s > 0, "push_force_interval_s": self.push_force_interval_s > 0,
                   "push_force_duration_s": 0 <= self.push_force_duration_s[0] <= self.push_force_duration_s[1],
+                  "push_force_chain": 0 <= self.push_force_chain <= 1,
                   "zero_command_below": self.zero_command_below >= 0,
                   "tracking_sigma": self.tracking_sigma > 0,
                   "soft_dof_pos_limit": 0 < self.soft_dof_pos_limit <= 1,
@@ -350,7 +353,10 @@ class BatchEnv:
             self._force[start] = np.stack([np.cos(heading), np.sin(heading), 0 * heading], axis=1) * magnitude[:, None]
             steps = self.rng.integers(self._force_steps[0], self._force_steps[1] + 1, len(start))
             self._force_left[start] = steps
-            self._force_next[start] = self._force_interval(len(start)) + steps
+            gap = self._force_interval(len(start))
+            if t.push_force_chain > 0:  # drawn only when asked for, so the other configs' random streams stay
+                gap[self.rng.uniform(size=len(start)) < t.push_force_chain] = 0
+            self._force_next[start] = gap + steps
         active = self._force_left > 0
         self._compose_forces(np.where(active[:, None], self._force, 0.0))
         self._force_left[active] -= 1

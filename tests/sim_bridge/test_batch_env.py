@@ -118,6 +118,29 @@ def test_a_pushed_env_moves(push: str) -> None:
     assert np.median(moved) > 0.03, moved
 
 
+@pytest.mark.parametrize("chain", [0.0, 1.0])
+def test_chained_force_pushes_switch_with_no_gap(chain: float) -> None:
+    task = dataclasses.replace(STILL, max_push_force_n=50.0, push_force_duration_s=(0.1, 0.1),
+                               push_force_interval_s=0.2, push_force_chain=chain)
+    env = make(task)
+    env.reset()
+    base = env.built.base_body_id
+    forces = []
+    for _ in range(40):  # 0.8 s: pushes of 5 policy steps, gaps of 5 to 15 when not chained
+        env.step(np.zeros((8, 12)))
+        forces.append(env.xfrc[:, base, :3].copy())
+    pushed = np.linalg.norm(np.array(forces), axis=2) > 0  # (steps, envs)
+    first = pushed.argmax(axis=0)
+    assert pushed.any(axis=0).all() and (first < 16).all()
+    gaps = [not pushed[f:, i].all() for i, f in enumerate(first)]
+    if chain:  # pushed at every step from the first push on, by a new force every 5 steps
+        assert not any(gaps)
+        switched = np.linalg.norm(np.diff(np.array(forces)[:, 0], axis=0), axis=1) > 0
+        assert switched.sum() >= 4
+    else:
+        assert all(gaps)
+
+
 def test_a_done_env_is_reset_and_the_others_are_untouched() -> None:
     envs = [make(), make()]
     for env in envs:
