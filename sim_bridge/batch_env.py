@@ -85,6 +85,9 @@ class TaskConfig:
     zero_command_below: float = 0.2  # m/s: a drawn xy command shorter than this becomes 0 (legged_gym's)
     rewards: RewardScales = field(default_factory=RewardScales)
     tracking_sigma: float = 0.25
+    # > 0: the air time a touchdown is rewarded for is clipped here (MuJoCo Playground's threshold_max), so a
+    # foot held up longer earns nothing more; 0: legged_gym's, unclipped (a 2 s hold earns three times a 1 s one)
+    feet_air_time_max_s: float = 0.0
     only_positive_rewards: bool = True
     soft_dof_pos_limit: float = 0.9
     randomize_friction: bool = True
@@ -112,7 +115,7 @@ class TaskConfig:
                   "push_force_duration_s": 0 <= self.push_force_duration_s[0] <= self.push_force_duration_s[1],
                   "push_force_chain": 0 <= self.push_force_chain <= 1,
                   "zero_command_below": self.zero_command_below >= 0,
-                  "tracking_sigma": self.tracking_sigma > 0,
+                  "tracking_sigma": self.tracking_sigma > 0, "feet_air_time_max_s": self.feet_air_time_max_s >= 0,
                   "soft_dof_pos_limit": 0 < self.soft_dof_pos_limit <= 1,
                   "max_push_force_n": self.max_push_force_n >= 0, "fall_tilt_deg": 0 <= self.fall_tilt_deg < 180}
         if bad := [k for k, ok in checks.items() if not ok]:
@@ -397,7 +400,9 @@ class BatchEnv:
         self.last_contacts = contact
         first_contact = (self.feet_air_time > 0.0) & contact_filt
         self.feet_air_time += self.dt
-        air = np.sum((self.feet_air_time - 0.5) * first_contact, axis=1)
+        cap = self.task.feet_air_time_max_s
+        rewarded = np.minimum(self.feet_air_time, cap) if cap > 0 else self.feet_air_time
+        air = np.sum((rewarded - 0.5) * first_contact, axis=1)
         air *= np.linalg.norm(self.commands[:, :2], axis=1) > 0.1
         self.feet_air_time *= ~contact_filt
         inputs = RewardInputs(

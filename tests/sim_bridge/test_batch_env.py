@@ -141,6 +141,22 @@ def test_chained_force_pushes_switch_with_no_gap(chain: float) -> None:
         assert all(gaps)
 
 
+@pytest.mark.parametrize("cap", [0.0, 1.0])
+def test_a_long_hold_earns_no_more_air_time_reward_than_the_cap(cap: float) -> None:
+    env = make(dataclasses.replace(STILL, lin_vel_x=(0.5, 0.5), feet_air_time_max_s=cap))
+    env.reset()
+    for _ in range(25):  # 0.5 s on zero actions: the robots stand, rocking from foot to foot
+        env.step(np.zeros((8, 12)))
+    env.feet_air_time[:] = 2.0  # as if every foot had been held up 2 s: those on the floor touch down now
+    env._compute_rewards()
+    held = 2.0 + env.dt
+    # legged_gym's term is the air time past 0.5 s, per foot touching down; the cap stops it growing with the hold
+    per_foot = (min(held, cap) if cap else held) - 0.5
+    feet_down = env.step_inputs.feet_air_reward / per_foot
+    np.testing.assert_allclose(feet_down, np.round(feet_down), atol=1e-9)
+    assert feet_down.min() >= 1 and feet_down.max() <= 4
+
+
 def test_a_done_env_is_reset_and_the_others_are_untouched() -> None:
     envs = [make(), make()]
     for env in envs:
