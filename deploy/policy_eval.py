@@ -172,6 +172,14 @@ class EvalSettings:
     push_period_s: float = 2.0             # "periodic": 0.5 Hz
     push_command_max: tuple[float, float, float] = (0.5, 0.5, 0.5)  # the paper's command space, m/s m/s rad/s
     seed: int = 0
+    # (kind, index) pairs: run only these trials of the push suite, each exactly as the full suite runs it (the
+    # same command, forces and sim seed), e.g. to look again at a fall; empty runs every trial
+    push_only: tuple[tuple[str, int], ...] = ()
+
+    def __post_init__(self) -> None:
+        if bad := [f"{k}:{i}" for k, i in self.push_only if k not in PUSH_KINDS or not 0 <= i < self.push_trials]:
+            raise ConfigError(f"push trials {', '.join(bad)}: expected KIND:N with KIND in {', '.join(PUSH_KINDS)} "
+                              f"and N in 0..{self.push_trials - 1}")
 
 
 def _map(jobs: int, fn: Any, tasks: list[tuple]) -> list[Any]:
@@ -215,12 +223,17 @@ def evaluate_pushes(cfg: RunConfig, s: EvalSettings, kind: str, jobs: int = 1) -
         command = rng.uniform(-1.0, 1.0, 3) * np.array(s.push_command_max)
         forces, hold = push_forces(kind, rng, cfg.robot.max_push_force_n, s.push_duration_s, s.push_period_s)
         tasks.append((cfg, tuple(command), forces, hold, s.settle_s, s.seed + 1000 + i))
-    results: list[TrialResult] = _map(jobs, push_trial, tasks)
+    # every trial is drawn above, so a chosen one gets the draws it has in the full suite
+    ids = [i for i in range(len(tasks)) if not s.push_only or (kind, i) in s.push_only]
+    results: list[TrialResult] = _map(jobs, push_trial, [tasks[i] for i in ids])
     falls = [{"trial": i, "command": list(r.command), "force_n": tasks[i][2].tolist(), "fall_time_s": r.fall_time_s}
-             for i, r in enumerate(results) if r.fell]
-    return {"kind": kind, "trials": len(results), "trial_s": s.push_duration_s, "max_force_n":
-            cfg.robot.max_push_force_n, "falls": len(falls), "fallen": falls[:10],
-            "tripped": sum(bool(r.tripped) for r in results)}
+             for i, r in zip(ids, results, strict=True) if r.fell]
+    out = {"kind": kind, "trials": len(results), "trial_s": s.push_duration_s, "max_force_n":
+           cfg.robot.max_push_force_n, "falls": len(falls), "fallen": falls if s.push_only else falls[:10],
+           "tripped": sum(bool(r.tripped) for r in results)}
+    if s.push_only:
+        out["only"] = ids
+    return out
 
 
 def evaluate(cfg: RunConfig, suites: Sequence[str], settings: EvalSettings, jobs: int = 1) -> dict[str, Any]:
@@ -232,5 +245,6 @@ def evaluate(cfg: RunConfig, suites: Sequence[str], settings: EvalSettings, jobs
     if "tracking" in suites:
         out["tracking"] = evaluate_tracking(cfg, settings, jobs)
     if "push" in suites:
-        out["push"] = {kind: evaluate_pushes(cfg, settings, kind, jobs) for kind in PUSH_KINDS}
+        kinds = [k for k in PUSH_KINDS if not settings.push_only or k in {k for k, _ in settings.push_only}]
+        out["push"] = {kind: evaluate_pushes(cfg, settings, kind, jobs) for kind in kinds}
     return out

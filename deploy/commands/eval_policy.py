@@ -10,7 +10,7 @@ from typing import Any
 from bus.errors import ConfigError
 from deploy.commands import add_config_argument
 from deploy.config import load_run_config
-from deploy.policy_eval import EvalSettings, evaluate
+from deploy.policy_eval import PUSH_KINDS, EvalSettings, evaluate
 
 SUITES = ("walk", "tracking", "push")
 
@@ -20,6 +20,13 @@ def _suites(text: str) -> tuple[str, ...]:
     if not names or any(s not in SUITES for s in names):
         raise argparse.ArgumentTypeError(f"expected a comma-separated subset of {','.join(SUITES)}, got {text!r}")
     return names
+
+
+def _push_trial(text: str) -> tuple[str, int]:
+    kind, _, index = text.partition(":")
+    if kind not in PUSH_KINDS or not index.isdigit():
+        raise argparse.ArgumentTypeError(f"expected KIND:N with KIND one of {', '.join(PUSH_KINDS)}, got {text!r}")
+    return kind, int(index)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -36,8 +43,12 @@ def parser() -> argparse.ArgumentParser:
                    help="the watchdog in the trials (default off: the trials measure the policy, falls included)")
     p.add_argument("--estimator", choices=("truth", "ekf"), default="truth",
                    help="state the policy observes (default truth: the policy's own figures, whatever the config says)")
-    p.add_argument("--suite", type=_suites, default=SUITES, help="comma-separated: walk,tracking,push (default all)")
+    p.add_argument("--suite", type=_suites,
+                   help="comma-separated: walk,tracking,push (default all; push alone with --push-trial)")
     p.add_argument("--push-trials", type=int, default=200, help="trials per push kind (default 200)")
+    p.add_argument("--push-trial", type=_push_trial, action="append", default=[], metavar="KIND:N",
+                   help="run only this push trial of the seed's suite (repeatable), exactly as the full suite runs it: "
+                   "e.g. constant:19 to look again at a fall an earlier --json listed")
     p.add_argument("--seed", type=int, default=0, help="seed of the trials' commands, pushes and sim noise")
     p.add_argument("--jobs", type=int, default=1, help="worker processes for tracking and push trials (default 1)")
     p.add_argument("--json", type=Path, help="write every result to this JSON file")
@@ -57,7 +68,8 @@ def format_results(r: dict[str, Any]) -> str:
                      f"at {t['worst_lin']['command']}, worst yaw {t['worst_yaw']['rmse_yaw']:.3f} at "
                      f"{t['worst_yaw']['command']}")
     for kind, pr in (r.get("push") or {}).items():
-        lines.append(f"- push {kind}: {pr['falls']} falls in {pr['trials']} trials of {pr['trial_s']:g} s, "
+        fallen = f" ({', '.join(str(f['trial']) for f in pr['fallen'])})" if "only" in pr and pr["falls"] else ""
+        lines.append(f"- push {kind}: {pr['falls']} falls{fallen} in {pr['trials']} trials of {pr['trial_s']:g} s, "
                      f"up to {pr['max_force_n']:g} N")
     return "\n".join(lines)
 
@@ -70,10 +82,13 @@ def main(argv: list[str]) -> int:
     for path in (args.json, args.card):  # refuse now, not after an hour of trials
         if path is not None and not path.parent.is_dir():
             raise ConfigError(f"{path}: no such directory {path.parent}")
+    if args.card is not None and args.push_trial:
+        raise ConfigError("--card with --push-trial: a card's evaluation is the whole suite, not chosen trials")
     if args.card is not None and not args.card.is_file():
         raise ConfigError(f"--card {args.card}: no such card (export-policy writes one)")
-    settings = EvalSettings(push_trials=args.push_trials, seed=args.seed)
-    results = evaluate(cfg, args.suite, settings, jobs=args.jobs)
+    settings = EvalSettings(push_trials=args.push_trials, seed=args.seed, push_only=tuple(args.push_trial))
+    suites = args.suite or (("push",) if args.push_trial else SUITES)
+    results = evaluate(cfg, suites, settings, jobs=args.jobs)
     text = format_results(results)
     print(text)
     if args.json:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from bus.errors import ConfigError
 from deploy.config import load_run_config
-from deploy.policy_eval import command_trial, push_forces, push_trial, tracking_grid
+from deploy.policy_eval import EvalSettings, command_trial, evaluate, push_forces, push_trial, tracking_grid
 from deploy.zero_policy import export_zero_policy
 
 A1_SIM = Path("configs/a1_sim.toml")
@@ -52,3 +54,25 @@ def test_the_tracking_grid_spans_the_policy_ranges_with_lateral_within_half_a_me
     assert (grid[:, 0].min(), grid[:, 0].max()) == (-1.0, 1.0)
     assert (grid[:, 1].min(), grid[:, 1].max()) == (-0.5, 0.5)
     assert (grid[:, 2].min(), grid[:, 2].max()) == (-1.0, 1.0)
+
+
+def test_a_chosen_push_trial_runs_as_it_does_in_the_whole_suite(zero_cfg) -> None:
+    # pushes to 8x the A1's bound against the zero policy: some trials topple it, some do not
+    cfg = dataclasses.replace(zero_cfg, robot=dataclasses.replace(zero_cfg.robot, max_push_force_n=200.0))
+    whole = EvalSettings(push_trials=6, push_duration_s=1.0, push_period_s=0.5, settle_s=0.2, seed=3)
+    full = evaluate(cfg, ("push",), whole)["push"]
+    fallen = {k: {f["trial"]: f for f in full[k]["fallen"]} for k in full}
+    kept = {k: [i for i in range(6) if i not in fallen[k]] for k in full}
+    assert fallen["constant"] and kept["constant"]
+    chosen = (("constant", min(fallen["constant"])), ("constant", kept["constant"][0]))
+    again = evaluate(cfg, ("push",), dataclasses.replace(whole, push_only=chosen))["push"]
+    assert list(again) == ["constant"]  # no periodic trial was chosen, so none ran
+    assert again["constant"]["trials"] == 2 and again["constant"]["only"] == sorted(i for _, i in chosen)
+    assert again["constant"]["fallen"] == [fallen["constant"][chosen[0][1]]]  # same command, force and fall time
+
+
+def test_a_push_trial_outside_the_suite_is_refused() -> None:
+    with pytest.raises(ConfigError, match="constant:200"):
+        EvalSettings(push_only=(("constant", 200),))
+    with pytest.raises(ConfigError, match="sideways:1"):
+        EvalSettings(push_only=(("sideways", 1),))
