@@ -23,7 +23,7 @@ from mujoco.batch import Batch
 
 from sim_bridge.model import BuiltModel, ModelSpec, build_model
 from sim_bridge.pd import pd_torque
-from sim_bridge.rewards import REWARDS, RewardInputs
+from sim_bridge.rewards import AFTER_CLIP, REWARDS, RewardInputs
 
 _CONTACT_N = 1.0  # N: a contact counts above this force (legged_gym's threshold; 0.1 N for collisions)
 _COLLISION_N = 0.1
@@ -44,6 +44,7 @@ class RewardScales:
     collision: float = -1.0
     action_rate: float = -0.01
     dof_pos_limits: float = -10.0
+    termination: float = 0.0  # legged_gym's, per fall (not time-out), added past the positive clip; 0 in A1, ANYmal C
 
 
 @dataclass(frozen=True, slots=True)
@@ -332,7 +333,7 @@ class BatchEnv:
         self.fell = base_contact.copy()
         time_outs = self.episode_length > self.max_episode_length
         dones = base_contact | time_outs
-        rewards = self._compute_rewards()
+        rewards = self._compute_rewards(base_contact)
         done_ids = np.flatnonzero(dones)
         info = {"time_outs": time_outs, "terms": self.step_terms,
                 "episode": {k: s[done_ids].copy() for k, s in self.episode_sums.items()}}
@@ -393,7 +394,7 @@ class BatchEnv:
         """Base linear velocity (R^T qvel[0:3]) and angular velocity (qvel[3:6]), both base frame, (n, 3)."""
         return quat_rotate_inverse(self.qpos[:, 3:7], self.qvel[:, 0:3]), self.qvel[:, 3:6].copy()
 
-    def _compute_rewards(self) -> np.ndarray:
+    def _compute_rewards(self, fell: np.ndarray) -> np.ndarray:
         lin_vel_b, ang_vel_b = self.base_velocities()
         contact = self._contact_force(self._feet_adr) > _CONTACT_N
         contact_filt = contact | self.last_contacts
@@ -410,18 +411,21 @@ class BatchEnv:
             projected_gravity=projected_gravity_batch(self.qpos[:, 3:7]), torques=self.torques.copy(),
             dof_pos=self.qpos[:, self._qadr], dof_vel=self.qvel[:, self._dadr], last_dof_vel=self.last_dof_vel,
             actions=self.actions, last_actions=self.last_actions, soft_dof_limits=self.soft_dof_limits,
-            collisions=self._contact_force(self._pen_adr) > _COLLISION_N, feet_air_reward=air, dt=self.dt,
-            tracking_sigma=self.task.tracking_sigma)
+            collisions=self._contact_force(self._pen_adr) > _COLLISION_N, feet_air_reward=air,
+            terminated=fell, dt=self.dt, tracking_sigma=self.task.tracking_sigma)
         self.step_inputs = inputs   # the state the step ended in, before any reset (the adversary's reward reads it)
-        total = np.zeros(self.num_envs)
+        total, after_clip = np.zeros(self.num_envs), np.zeros(self.num_envs)
         for name, scale in self._scales.items():
             term = REWARDS[name](inputs) * scale
-            total += term
+            if name in AFTER_CLIP:
+                after_clip += term
+            else:
+                total += term
             self.episode_sums[name] += term
             self.step_terms[name] = term
         if self.task.only_positive_rewards:
             np.maximum(total, 0.0, out=total)
-        return total
+        return total + after_clip
 
     def compute_observations(self) -> np.ndarray:
         """legged_gym's 48 terms, scaled, noised (if enabled) and clipped; float32 (num_envs, 48)."""

@@ -29,6 +29,7 @@ class RewardInputs:
     soft_dof_limits: np.ndarray  # (12, 2) lower, upper, rad
     collisions: np.ndarray  # (n, k) bool, penalised geoms touching the floor
     feet_air_reward: np.ndarray  # (n,) legged_gym's air-time sum at first contact, s (see BatchEnv)
+    terminated: np.ndarray  # (n,) bool, the episode ends this step on a fall (base contact or tilt), not a time-out
     dt: float  # policy step, s
     tracking_sigma: float
 
@@ -79,6 +80,14 @@ def _reward_dof_pos_limits(r: RewardInputs) -> np.ndarray:
     above = np.maximum(r.dof_pos - r.soft_dof_limits[:, 1], 0.0)
     return np.sum(below + above, axis=1)
 
+
+def _reward_termination(r: RewardInputs) -> np.ndarray:
+    return r.terminated.astype(np.float64)
+
+
+# Added after only_positive_rewards' clip, as legged_gym does, so a fall costs something even on a step whose
+# other terms sum below 0.
+AFTER_CLIP = frozenset({"termination"})
 
 REWARDS: dict[str, Callable[[RewardInputs], np.ndarray]] = {
     name.removeprefix("_reward_"): fn for name, fn in globals().items() if name.startswith("_reward_")

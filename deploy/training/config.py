@@ -180,8 +180,11 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
         raise ConfigError(f"{path}: no such training config") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-    if overrides.get("task"):   # a finetune's task values (robustify), over the file's
-        raw["task"] = {**raw.get("task", {}), **overrides["task"]}
+    if overrides.get("task"):   # a finetune's task values (robustify), over the file's; a sub-table
+        task = raw.setdefault("task", {})  # ([task.rewards], [task.noise]) is merged key by key, not replaced
+        for key, value in overrides["task"].items():
+            both = isinstance(value, dict) and isinstance(task.get(key), dict)
+            task[key] = {**task[key], **value} if both else value
     if "max_push_force_n" in raw.get("task", {}):
         raise ConfigError(f"{path} [task] max_push_force_n: the push bound is the robot file's max_push_force_n; "
                           "remove it here")

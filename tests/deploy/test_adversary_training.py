@@ -19,6 +19,7 @@ from attacker.observation import AttackObservation
 from bus.errors import ConfigError
 from deploy.training.adversary_config import load_adversary_config
 from deploy.training.adversary_env import AdversaryEnv
+from deploy.training.config import load_train_config
 
 A1_ADVERSARY = Path("configs/attack/a1_base_force.toml")
 ANYMAL_ADVERSARY = Path("configs/attack/anymal_c_base_force.toml")
@@ -301,6 +302,13 @@ def test_robustify_task_table_replaces_the_training_tasks_values(tmp_path):
     assert cfg.train.task.lin_vel_x == (-0.5, 0.5) and cfg.train.task.zero_command_below == 0.0
     assert cfg.train.task.lin_vel_y == (-1.0, 1.0) and cfg.task_overrides == {"lin_vel_x": [-0.5, 0.5],
                                                                               "zero_command_below": 0.0}
+    cfg = load_robustify_config(_robustify_file(tmp_path, "[task.rewards]\ntermination = -200.0\n"))
+    assert cfg.train.task.rewards.termination == -200.0
+    # a sub-table is merged key by key: ANYmal C's own scales (orientation -5, where the default is 0) stay
+    anymal = Path("configs/train/anymal_c_flat.toml")
+    base = load_train_config(anymal).task.rewards
+    merged = load_train_config(anymal, task={"rewards": {"termination": -200.0}}).task.rewards
+    assert merged == dataclasses.replace(base, termination=-200.0) and base.orientation == -5.0
     for bad, key in (("[task]\nmax_push_force_n = 50.0\n", "push_force_scale"),
                      ("[task]\nlin_vel_q = 1.0\n", "lin_vel_q"),
                      ("[task]\nzero_command_below = -1.0\n", "zero_command_below")):

@@ -13,7 +13,7 @@ import tomli_w
 from deploy.contract import load_contract
 from deploy.export import legged_gym_fields
 from deploy.observation import ObservationBuilder
-from sim_bridge.batch_env import BatchEnv, NoiseScales, TaskConfig, build_training_model
+from sim_bridge.batch_env import BatchEnv, NoiseScales, RewardScales, TaskConfig, build_training_model
 from sim_bridge.model import build_model
 from tests.samples import A1_DEFAULTS
 from tests.samples import A1_JOINTS as A1
@@ -148,7 +148,7 @@ def test_a_long_hold_earns_no_more_air_time_reward_than_the_cap(cap: float) -> N
     for _ in range(25):  # 0.5 s on zero actions: the robots stand, rocking from foot to foot
         env.step(np.zeros((8, 12)))
     env.feet_air_time[:] = 2.0  # as if every foot had been held up 2 s: those on the floor touch down now
-    env._compute_rewards()
+    env._compute_rewards(np.zeros(8, dtype=bool))
     held = 2.0 + env.dt
     # legged_gym's term is the air time past 0.5 s, per foot touching down; the cap stops it growing with the hold
     per_foot = (min(held, cap) if cap else held) - 0.5
@@ -178,6 +178,27 @@ def test_a_done_env_is_reset_and_the_others_are_untouched() -> None:
     np.testing.assert_array_equal(fallen.qvel[others], envs[0].qvel[others])
     assert fallen.episode_length[2] == 0 and fallen.qpos[2, 2] == pytest.approx(A1_SPEC.spawn_height_m)
     assert (fallen.episode_length[others] == 6).all()
+
+
+def test_a_fall_costs_the_termination_penalty_past_the_positive_clip() -> None:
+    scales = dataclasses.replace(RewardScales(), termination=-200.0)
+    envs = [make(dataclasses.replace(QUIET, rewards=r)) for r in (RewardScales(), scales)]
+    for env in envs:
+        env.reset()
+        for action in random_actions(env, 5):
+            env.step(action)
+        q = env.qpos[2].copy()
+        q[2], q[3:7] = 0.05, [0.0, 1.0, 0.0, 0.0]  # upside down on the floor: trunk contact
+        env.qpos[2] = q
+        env.batch.forward(np.array([2]))
+    action = random_actions(envs[0], 1, seed=9)[0]
+    (_, plain, done, _), (_, penalised, _, info) = (env.step(action) for env in envs)
+    assert done.tolist() == [i == 2 for i in range(8)] and (plain >= 0).all()
+    # legged_gym adds it after the clip: the fall's step reward is below 0 by the whole penalty, the others unchanged
+    expected = plain.copy()
+    expected[2] += -200.0 * envs[1].dt
+    np.testing.assert_allclose(penalised, expected, rtol=1e-12, atol=1e-12)
+    assert info["terms"]["termination"].tolist() == [-200.0 * envs[1].dt if i == 2 else 0.0 for i in range(8)]
 
 
 def test_same_seed_gives_identical_rollouts() -> None:
