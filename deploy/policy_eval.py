@@ -245,6 +245,6 @@ def evaluate(cfg: RunConfig, suites: Sequence[str], settings: EvalSettings, jobs
     if "tracking" in suites:
         out["tracking"] = evaluate_tracking(cfg, settings, jobs)
     if "push" in suites:
-        kinds = [k for k in PUSH_KINDS if not settings.push_only or k in {k for k, _ in settings.push_only}]
-        out["push"] = {kind: evaluate_pushes(cfg, settings, kind, jobs) for kind in kinds}
+        chosen = {kind for kind, _ in settings.push_only} or set(PUSH_KINDS)
+        out["push"] = {kind: evaluate_pushes(cfg, settings, kind, jobs) for kind in PUSH_KINDS if kind in chosen}
     return out

@@ -23,8 +23,8 @@ def _suites(text: str) -> tuple[str, ...]:
 
 
 def _push_trial(text: str) -> tuple[str, int]:
-    kind, _, index = text.partition(":")
-    if kind not in PUSH_KINDS or not index.isdigit():
+    kind, _, index = text.partition(":")  # the kind and the range are EvalSettings' to check
+    if not index.isdigit():
         raise argparse.ArgumentTypeError(f"expected KIND:N with KIND one of {', '.join(PUSH_KINDS)}, got {text!r}")
     return kind, int(index)
 
