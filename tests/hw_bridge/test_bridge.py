@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 import pytest
@@ -89,10 +90,14 @@ def test_activate_enters_motor_mode_with_damping_then_commands_hold_the_pose(rig
     assert all(fw.motor_mode for fw in fws)
     assert eventually(lambda: all(fw.setpoint[2] == 0.0 and fw.setpoint[3] > 0 for fw in fws))   # kp 0, kd > 0
     applied = None
+    # At the daemon's 50 Hz: 1 s of standing. Unpaced, 50 ticks are ~0.15 s of emulator time, not always
+    # enough for the legs to come back from the sag under damping (a loaded CI machine saw 0.19 rad).
+    start = time.monotonic()
     for k in range(50):
         frame = rig.bridge.read()
         assert frame.bridge_fault == ""
         applied = rig.bridge.write(_command(rig, k))
+        time.sleep(max(0.0, start + 0.02 * (k + 1) - time.monotonic()))
     np.testing.assert_allclose(applied.kp, 60.0, rtol=2e-3)
     frame = rig.bridge.read()
     assert np.max(np.abs(frame.q - rig.default_q())) < 0.15   # standing at kp 60 (calves sag ~0.07 rad)
@@ -112,7 +117,8 @@ def test_a_poll_sent_ahead_of_the_tick_is_what_read_takes(rig):
     assert sent() == before + 12   # one poll frame per motor, now
     frame = rig.bridge.read()
     assert sent() == before + 12 and frame.bridge_fault == ""   # read() sent nothing: it took the replies
-    assert np.max(np.abs(frame.q - rig.default_q())) < 0.15
+    # the robot's pose, not a zero frame: within the calves' 0.22 rad dip ~0.2 s after activate() (a slow machine)
+    assert np.max(np.abs(frame.q - rig.default_q())) < 0.3
     assert len(rig.bridge.exchange_s) == round_trips   # no round trip of its own to report
     rig.bridge.write(_command(rig, 5))
     timing = rig.bridge.timing_samples()
