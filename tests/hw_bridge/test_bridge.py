@@ -90,8 +90,8 @@ def test_activate_enters_motor_mode_with_damping_then_commands_hold_the_pose(rig
     assert all(fw.motor_mode for fw in fws)
     assert eventually(lambda: all(fw.setpoint[2] == 0.0 and fw.setpoint[3] > 0 for fw in fws))   # kp 0, kd > 0
     applied = None
-    # At the daemon's 50 Hz: 1 s of standing. Unpaced, 50 ticks are ~0.15 s of emulator time, not always
-    # enough for the legs to come back from the sag under damping (a loaded CI machine saw 0.19 rad).
+    # At the daemon's 50 Hz: 1 s of standing. The calves dip by up to ~0.22 rad about 0.2 s after activate()
+    # and settle at ~0.08; unpaced, 50 ticks took ~0.2 s and a loaded CI machine caught the dip (0.19 rad).
     start = time.monotonic()
     for k in range(50):
         frame = rig.bridge.read()
