@@ -92,12 +92,12 @@ def test_activate_enters_motor_mode_with_damping_then_commands_hold_the_pose(rig
     applied = None
     # At the daemon's 50 Hz: 1 s of standing. The calves dip by up to ~0.22 rad about 0.2 s after activate()
     # and settle at ~0.08; unpaced, 50 ticks took ~0.2 s and a loaded CI machine caught the dip (0.19 rad).
-    start = time.monotonic()
+    period, start = rig.cfg.daemon.control_period_s, time.monotonic()
     for k in range(50):
         frame = rig.bridge.read()
         assert frame.bridge_fault == ""
         applied = rig.bridge.write(_command(rig, k))
-        time.sleep(max(0.0, start + 0.02 * (k + 1) - time.monotonic()))
+        time.sleep(max(0.0, start + period * (k + 1) - time.monotonic()))
     np.testing.assert_allclose(applied.kp, 60.0, rtol=2e-3)
     frame = rig.bridge.read()
     assert np.max(np.abs(frame.q - rig.default_q())) < 0.15   # standing at kp 60 (calves sag ~0.07 rad)
@@ -117,8 +117,7 @@ def test_a_poll_sent_ahead_of_the_tick_is_what_read_takes(rig):
     assert sent() == before + 12   # one poll frame per motor, now
     frame = rig.bridge.read()
     assert sent() == before + 12 and frame.bridge_fault == ""   # read() sent nothing: it took the replies
-    # the robot's pose, not a zero frame: within the calves' 0.22 rad dip ~0.2 s after activate() (a slow machine)
-    assert np.max(np.abs(frame.q - rig.default_q())) < 0.3
+    assert np.max(np.abs(frame.q - rig.default_q())) < 0.15   # 5 ticks, ~0.03 s: before the calves' dip
     assert len(rig.bridge.exchange_s) == round_trips   # no round trip of its own to report
     rig.bridge.write(_command(rig, 5))
     timing = rig.bridge.timing_samples()
