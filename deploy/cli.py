@@ -17,6 +17,7 @@ COMMANDS = {
     "train-adversary": ("deploy.commands.train_adversary", "train an adversary (PPO + Lipschitz) against a policy"),
     "eval-adversary": ("deploy.commands.eval_adversary", "an adversary on its training physics: falls, smoothness"),
     "robustify": ("deploy.commands.robustify", "finetune a policy against a frozen adversary and export it"),
+    "screen-pushes": ("deploy.commands.screen_pushes", "the daemon's push trials, thousands at once in the batch env"),
     "export-policy": ("deploy.commands.export_policy", "export a training checkpoint with its contract"),
     "eval-policy": ("deploy.commands.eval_policy", "walk, tracking and push trials of a policy in the daemon"),
     "eval-estimator": ("deploy.commands.eval_estimator", "the ekf estimate against the sim's truth while walking"),

@@ -107,6 +107,7 @@ class TaskConfig:
     push_force_interval_s: float = 5.0
     push_force_chain: float = 0.0
     reset_base_vel: float = 0.5  # legged_gym: base linear and angular velocity U(-0.5, 0.5) at reset
+    reset_joint_scale: tuple[float, float] = (0.5, 1.5)  # legged_gym: joints at the default pose x U(0.5, 1.5)
     fall_tilt_deg: float = 0.0  # > 0: an episode also ends when the base tilts beyond this (the daemon's fall); 0 off
 
     def __post_init__(self) -> None:
@@ -115,6 +116,7 @@ class TaskConfig:
                   "push_interval_s": self.push_interval_s > 0, "push_force_interval_s": self.push_force_interval_s > 0,
                   "push_force_duration_s": 0 <= self.push_force_duration_s[0] <= self.push_force_duration_s[1],
                   "push_force_chain": 0 <= self.push_force_chain <= 1,
+                  "reset_joint_scale": 0 <= self.reset_joint_scale[0] <= self.reset_joint_scale[1],
                   "zero_command_below": self.zero_command_below >= 0,
                   "tracking_sigma": self.tracking_sigma > 0, "feet_air_time_max_s": self.feet_air_time_max_s >= 0,
                   "soft_dof_pos_limit": 0 < self.soft_dof_pos_limit <= 1,
@@ -265,13 +267,13 @@ class BatchEnv:
         return self.compute_observations()
 
     def reset_idx(self, ids: np.ndarray) -> None:
-        """Reset only environments `ids`: joints default x U(0.5, 1.5) at rest, base at spawn height."""
+        """Reset only environments `ids`: joints default x U(reset_joint_scale) at rest, base at spawn height."""
         if len(ids) == 0:
             return
         k, t = len(ids), self.task
         self.batch.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         q = self.qpos[ids]
-        q[:, self._qadr] = self.default_dof_pos * self.rng.uniform(0.5, 1.5, (k, 12))
+        q[:, self._qadr] = self.default_dof_pos * self.rng.uniform(*t.reset_joint_scale, (k, 12))
         self.qpos[ids] = q
         v = np.zeros((k, self.qvel.shape[1]))
         v[:, :6] = self.rng.uniform(-t.reset_base_vel, t.reset_base_vel, (k, 6))

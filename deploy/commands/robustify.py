@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from bus.errors import ConfigError
 from deploy.training.robustify import load_robustify_config
 
 
@@ -15,7 +16,8 @@ def parser() -> argparse.ArgumentParser:
         "own task, rewards and PPO from its training config, the actor warm-started from the exported policy (and the "
         "critic from its training checkpoint if given, else fitted first with the actor frozen), a fraction of the "
         "environments (default 5 %) attacked by the frozen adversary through the envelope and the rest under the "
-        "usual randomisation; then export it with its contract and a card. See docs/adversaries.md.",
+        "usual randomisation; then export it with its contract and a card: the last checkpoint, or with a [select] "
+        "table the one that falls least in the batched push screen. See docs/adversaries.md.",
     )
     p.add_argument("--config", required=True, type=Path, help="e.g. configs/robustify/anymal_c_base_force.toml")
     p.add_argument("--adversary", type=Path, help="the adversary's contract (default: the config's)")
@@ -30,25 +32,42 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, help="checkpoints and log (default: the config's run_dir)")
     p.add_argument("--export-dir", type=Path, help="where the finetuned policy goes (default: the config's)")
     p.add_argument("--no-export", action="store_true", help="train only")
+    p.add_argument("--no-select", action="store_true", help="export the last checkpoint even with a [select] table")
+    p.add_argument("--select-only", action="store_true",
+                   help="no training: screen the run directory's checkpoints as [select] says and export the one "
+                   "that falls least (a finished run, or one stopped early)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (the per-iteration lines stay)")
     return p
 
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
+    if args.select_only and (args.no_select or args.no_export):
+        raise ConfigError("--select-only exports the chosen checkpoint; it cannot go with --no-select or --no-export")
     cfg = load_robustify_config(args.config, adversary=args.adversary, policy=args.policy, checkpoint=args.checkpoint,
                                 adversary_fraction=args.fraction, anchor_coef=args.anchor_coef,
                                 max_iterations=args.max_iterations, seed=args.seed,
                                 num_envs=args.num_envs, run_dir=args.run_dir, export_dir=args.export_dir)
-    from deploy.training.robustify import export_robust, robustify
+    from deploy.training.robustify import export_robust, robustify, select_checkpoint
 
-    try:
-        result = robustify(cfg, progress=not args.no_progress)
-    except KeyboardInterrupt:
-        return 130
-    print(f"locokit robustify: {result.iterations} iterations ({cfg.warmup} critic warm-up), {result.samples:,} "
-          f"samples, {result.wall_time_s / 60:.1f} min; checkpoint {result.checkpoint}")
-    if not args.no_export:
-        written = export_robust(cfg, result.checkpoint)
-        print("exported: " + ", ".join(str(p) for p in written.values()))
+    if args.select_only:
+        last = None
+    else:
+        try:
+            result = robustify(cfg, progress=not args.no_progress)
+        except KeyboardInterrupt:
+            return 130
+        print(f"locokit robustify: {result.iterations} iterations ({cfg.warmup} critic warm-up), {result.samples:,} "
+              f"samples, {result.wall_time_s / 60:.1f} min; checkpoint {result.checkpoint}")
+        last = result.checkpoint
+        if args.no_export:
+            return 0
+    if cfg.file.select is not None and not args.no_select:
+        chosen, rows = select_checkpoint(cfg, last)
+    elif last is None:
+        raise ConfigError(f"{cfg.path}: --select-only needs a [select] table in the config")
+    else:
+        chosen, rows = last, None
+    written = export_robust(cfg, chosen, rows)
+    print("exported: " + ", ".join(str(p) for p in written.values()))
     return 0

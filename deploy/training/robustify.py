@@ -12,9 +12,11 @@ The result is exported with its contract, like a trained policy, and its card sa
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,8 +34,26 @@ from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
 from deploy.training.config import SymmetrySection, TrainConfig, load_train_config
+from deploy.training.push_screen import PushScreen, checkpoint_number, screen_checkpoints
 from deploy.training.vec_env import RslVecEnv
 from sim_bridge.batch_env import BatchEnv
+
+
+@dataclass(frozen=True, slots=True)
+class SelectSection:
+    """[select]: after finetuning, every saved checkpoint from `from_checkpoint` on (and the last) goes through the
+    batched push screen (deploy/training/push_screen.py) and the one that falls least is exported, the later of a
+    tie; without [select] the last checkpoint is."""
+
+    trials: int = 1024          # per checkpoint, half constant and half periodic, the same trials for each
+    seed: int = 1000            # the screen's: none of eval-policy's, so the choice is made on none of its trials
+    from_checkpoint: int = 200  # model_<N>.pt with N >= this (N counts the critic's warm-up iterations)
+
+    def __post_init__(self) -> None:
+        if not (self.trials >= 2 and self.trials % 2 == 0):
+            raise ValueError(f"trials: expected an even number >= 2 (half of each kind), got {self.trials}")
+        if self.from_checkpoint < 0:
+            raise ValueError(f"from_checkpoint: expected >= 0, got {self.from_checkpoint}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -56,6 +76,7 @@ class _RobustifyFile:
     anchor_coef: float = 0.0     # > 0: hold the actor near its start on the unattacked envs (deploy/training/anchor)
     push_force_scale: float = 1.0  # the task's random pushes go up to this x the robot's max_push_force_n
     symmetry: SymmetrySection | None = None  # [symmetry]: mirror the finetune's batches; else the train config's
+    select: SelectSection | None = None      # [select]: export the checkpoint the push screen ranks first
 
     def __post_init__(self) -> None:
         checks = {"max_iterations": self.max_iterations >= 1,
@@ -234,6 +255,44 @@ def robustify(cfg: RobustifyConfig, *, progress: bool = True):
                                       "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}})
 
 
+SCREEN_FILE = "push_screen.json"   # in the run directory: the [select] screen's trials, falls and choice
+
+
+def select_checkpoint(cfg: RobustifyConfig, last: Path | None = None,
+                      log: Callable[[str], None] = print) -> tuple[Path, list[dict[str, Any]]]:
+    """The [select] screen over the run directory's checkpoints up to `last` (default: the latest there); returns
+    the chosen checkpoint and every row, and writes both to the run directory's push_screen.json."""
+    s = cfg.file.select
+    if s is None:
+        raise ConfigError(f"{cfg.path}: choosing a checkpoint needs a [select] table (trials, seed, from_checkpoint)")
+    run_dir = cfg.train.run_dir
+    found = sorted(run_dir.glob("model_*.pt"), key=checkpoint_number)
+    if last is None:
+        if not found:
+            raise ConfigError(f"{run_dir}: no model_<N>.pt checkpoints to choose from")
+        last = found[-1]
+    n_last = checkpoint_number(last)
+    candidates = [p for p in found if s.from_checkpoint <= checkpoint_number(p) < n_last] + [last]
+    screen = PushScreen(trials=s.trials, seed=s.seed)
+    rows = screen_checkpoints(cfg.train, candidates, screen, log)
+    best = min(reversed(rows), key=lambda r: r["falls"])     # the first minimum of the reversed rows: the latest
+    chosen = run_dir / best["checkpoint"]
+    (run_dir / SCREEN_FILE).write_text(json.dumps({"screen": dataclasses.asdict(screen), "robot_push_bound_n":
+                                                   cfg.train.robot.max_push_force_n, "rows": rows,
+                                                   "chosen": best["checkpoint"]}, indent=1) + "\n")
+    log(f"push screen: chose {chosen.name} ({best['falls']} of {s.trials} fell)")
+    return chosen, rows
+
+
+def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, Any]]) -> str:
+    s = cfg.file.select
+    table = ", ".join(f"`{r['checkpoint']}` {r['falls']}" for r in rows)
+    return (f"\nExported `{checkpoint.name}`, the checkpoint that fell least in the batched push screen "
+            f"(deploy/training/push_screen.py: {s.trials} trials of the daemon's push suite in the training physics, "
+            f"half constant and half at 0.5 Hz, up to the robot's {cfg.train.robot.max_push_force_n:g} N, seed "
+            f"{s.seed}; the later of a tie). Falls per checkpoint: {table}.\n")
+
+
 def _symmetry_words(s: SymmetrySection) -> str:
     words = ["mirrored samples in every mini-batch"] if s.use_data_augmentation else []
     if s.use_mirror_loss:
@@ -241,9 +300,10 @@ def _symmetry_words(s: SymmetrySection) -> str:
     return ", ".join(words)
 
 
-def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
+def export_robust(cfg: RobustifyConfig, checkpoint: Path,
+                  screen_rows: list[dict[str, Any]] | None = None) -> dict[str, Path]:
     """The finetuned policy as a trained one is exported (TorchScript, ONNX, contracts, card), and the card
-    says it was robustified, against what and from what."""
+    says it was robustified, against what and from what, and (`screen_rows`) how the checkpoint was chosen."""
     from deploy.training.export import CARD, export_checkpoint, relative_to_cwd
 
     # The contract names the commands the policy is deployed for: its start policy's, not a finetune's narrower
@@ -275,5 +335,7 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path) -> dict[str, Path]:
         text += ("The finetune's task differs from the training config's in: "
                  + ", ".join(f"`{k} = {v}`" for k, v in cfg.task_overrides.items()) + "; the contract keeps the "
                  "start policy's command ranges (" + ", ".join(f"{k} {list(v)}" for k, v in start.items()) + ").\n")
+    if screen_rows:
+        text += _screen_words(cfg, checkpoint, screen_rows)
     card.write_text(text)
     return written

@@ -1,0 +1,118 @@
+"""The daemon's push suite (`eval-policy --suite push`, the paper's ST1 and ST2) run in the batch environment:
+thousands of trials at once, to rank policies or a finetune's checkpoints before the daemon's trials judge them.
+
+The same physics, PD law and fall rule as the daemon (trunk contact or tilt beyond the robot's fall_tilt_deg),
+on the robot's nominal model: no friction or mass randomisation, no training pushes, no observation noise (the
+daemon's trials read ground truth). Each trial starts at the default pose at rest, walks `settle_s` with one
+command drawn in the paper's command space, then holds one random horizontal force on the base ("constant") or a
+new one every `period_s` ("periodic") for `duration_s`; magnitudes U(0, max_push_force_n), headings U(-pi, pi),
+as `deploy.policy_eval.push_forces` draws them. A fall at any time counts, as in the daemon.
+
+What differs from the daemon's trials: no stand ramp (the settle starts from the pose instead), no IMU noise, and
+the forces of one trial are not those of the daemon's trial of the same index. Measured on ANYmal C's finetunes
+(docs/training.md), the screen ranks policies as the daemon's trials do, at about 1/10 of the time per trial.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from bus.errors import ConfigError
+from deploy.training.config import TrainConfig
+from sim_bridge.batch_env import BatchEnv, TaskConfig
+
+Policy = Callable[[torch.Tensor], torch.Tensor]
+
+
+@dataclass(frozen=True, slots=True)
+class PushScreen:
+    """How many trials, at which seed, and their timing (the daemon's suite: 10 s trials, 0.5 Hz, ±0.5 commands)."""
+
+    trials: int = 1024              # in all: half constant, half periodic
+    seed: int = 1000                # a seed no daemon evaluation uses, so choosing on it chooses on none of theirs
+    settle_s: float = 3.0           # walking before the first push (the daemon: a stand ramp, then 2 s)
+    duration_s: float = 10.0
+    period_s: float = 2.0
+    command_max: tuple[float, float, float] = (0.5, 0.5, 0.5)
+    force_scale: float = 1.0        # x the robot's max_push_force_n
+
+    def __post_init__(self) -> None:
+        checks = {"trials": self.trials >= 2 and self.trials % 2 == 0, "settle_s": self.settle_s >= 0,
+                  "duration_s": self.duration_s > 0, "period_s": self.period_s > 0,
+                  "command_max": all(c >= 0 for c in self.command_max), "force_scale": self.force_scale >= 0}
+        if bad := [k for k, ok in checks.items() if not ok]:
+            raise ValueError(f"push screen: out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)} "
+                             "(trials: an even number >= 2, half of each kind; times > 0)")
+
+
+def screen_task(task: TaskConfig, num_envs: int, fall_tilt_deg: float) -> TaskConfig:
+    """The training task as the daemon's trials run it: nominal robot, no pushes or noise of its own, commands
+    held, the daemon's fall rule, and a reset to the default pose at rest."""
+    return dataclasses.replace(
+        task, num_envs=num_envs, noise=dataclasses.replace(task.noise, enabled=False), randomize_friction=False,
+        randomize_base_mass=False, push_robots=False, max_push_force_n=0.0, reset_base_vel=0.0,
+        reset_joint_scale=(1.0, 1.0), resampling_time_s=1e6, episode_length_s=1e6, fall_tilt_deg=fall_tilt_deg)
+
+
+def screen_pushes(cfg: TrainConfig, policy: Policy, screen: PushScreen = PushScreen()) -> dict[str, int]:
+    """Falls of `policy` (raw observations in, actions out: an export or `load_actor`'s) in each kind of trial.
+
+    Returns {"constant": falls, "periodic": falls, "trials_per_kind": n}.
+    """
+    r, n = cfg.robot, screen.trials
+    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles, screen_task(cfg.task, n, r.fall_tilt_deg),
+                   seed=screen.seed, nthread=cfg.num_threads)
+    rng = np.random.default_rng(screen.seed)
+    periodic = np.arange(n) >= n // 2
+    env.reset()
+    env.commands[:] = rng.uniform(-1.0, 1.0, (n, 3)) * np.array(screen.command_max)
+    obs = env.compute_observations()
+    count = math.ceil(screen.duration_s / screen.period_s)
+    heading = rng.uniform(-math.pi, math.pi, (n, count))
+    magnitude = rng.uniform(0.0, screen.force_scale * r.max_push_force_n, (n, count))
+    forces = np.stack([np.cos(heading) * magnitude, np.sin(heading) * magnitude, np.zeros((n, count))], axis=2)
+    forces[~periodic] = forces[~periodic, :1]   # constant: the first force for the whole trial
+    settle, steps = round(screen.settle_s / env.dt), round(screen.duration_s / env.dt)
+    per = round(screen.period_s / env.dt)
+    fallen = np.zeros(n, dtype=bool)
+    with torch.inference_mode():
+        for i in range(settle + steps):
+            if i >= settle:   # a fallen robot is reset by the env and walks on unpushed; it counts no more
+                env.attack_base_force[:] = np.where(fallen[:, None], 0.0, forces[:, (i - settle) // per])
+            actions = policy(torch.from_numpy(obs)).numpy()
+            obs, _, _, _ = env.step(actions)
+            fallen |= env.fell
+    return {"constant": int(fallen[~periodic].sum()), "periodic": int(fallen[periodic].sum()),
+            "trials_per_kind": n // 2}
+
+
+def checkpoint_number(path: Path) -> int:
+    """N of an rsl_rl `model_<N>.pt`."""
+    try:
+        return int(path.stem.removeprefix("model_"))
+    except ValueError:
+        raise ConfigError(f"{path}: expected a checkpoint named model_<iteration>.pt") from None
+
+
+def screen_checkpoints(cfg: TrainConfig, checkpoints: Sequence[Path], screen: PushScreen,
+                       log: Callable[[str], None] = print) -> list[dict[str, Any]]:
+    """Each checkpoint's deterministic actor through the same screen (same trials); one row per checkpoint."""
+    from deploy.training.trainer import load_actor
+
+    rows = []
+    for path in checkpoints:
+        t0 = time.perf_counter()
+        falls = screen_pushes(cfg, load_actor(cfg, path), screen)
+        rows.append({"checkpoint": path.name, "falls": falls["constant"] + falls["periodic"], **falls})
+        log(f"push screen: {path.name}: {rows[-1]['falls']} of {screen.trials} trials fell (constant "
+            f"{falls['constant']}, periodic {falls['periodic']}), {time.perf_counter() - t0:.0f} s")
+    return rows

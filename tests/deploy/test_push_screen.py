@@ -1,0 +1,93 @@
+"""The batched push screen (deploy/training/push_screen.py) and robustify's [select], which exports the checkpoint
+the screen ranks first."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+
+from bus.errors import ConfigError, ContractError
+from deploy.commands import screen_pushes as cli
+from deploy.training.config import load_train_config
+from deploy.training.push_screen import PushScreen, screen_pushes, screen_task
+from tests.deploy.test_adversary_training import _robustify_file
+
+A1_TRAIN = Path("configs/train/a1_flat.toml")
+A1_POLICY = Path("configs/policies/a1_flat_push/policy.toml")
+
+
+def _a1(num_threads: int = 1):
+    return dataclasses.replace(load_train_config(A1_TRAIN), num_threads=num_threads)
+
+
+def _policy(path: Path = A1_POLICY):
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        return torch.jit.load(str(path.with_suffix(".pt")), map_location="cpu").eval()
+
+
+def test_the_screen_runs_the_daemons_trials_on_the_nominal_robot():
+    cfg = _a1()
+    t = screen_task(cfg.task, 8, cfg.robot.fall_tilt_deg)
+    assert not (t.noise.enabled or t.randomize_friction or t.randomize_base_mass or t.push_robots)
+    assert t.max_push_force_n == 0 and t.reset_base_vel == 0 and t.reset_joint_scale == (1.0, 1.0)
+    assert t.fall_tilt_deg == cfg.robot.fall_tilt_deg and (t.kp, t.kd, t.action_scale) == (
+        cfg.task.kp, cfg.task.kd, cfg.task.action_scale)
+
+
+def test_the_pushes_reach_the_robot_and_the_falls_are_counted():
+    """The committed push-robust A1 walks its trials at the bound; eight times the bound (forces U(0, 8 x bound)) throws most."""
+    cfg, policy = _a1(), _policy()
+    at_bound = screen_pushes(cfg, policy, PushScreen(trials=16, duration_s=4.0))
+    too_hard = screen_pushes(cfg, policy, PushScreen(trials=16, duration_s=4.0, force_scale=8.0))
+    assert at_bound == {"constant": 0, "periodic": 0, "trials_per_kind": 8}
+    assert too_hard["constant"] + too_hard["periodic"] >= 10, too_hard
+    assert screen_pushes(cfg, policy, PushScreen(trials=16, duration_s=4.0, force_scale=8.0)) == too_hard
+
+
+def test_bad_screens_and_policies_are_refused(tmp_path):
+    with pytest.raises(ValueError, match="trials"):
+        PushScreen(trials=7)
+    stiffer = dataclasses.replace(_a1(), task=dataclasses.replace(_a1().task, kp=40.0))
+    with pytest.raises(ContractError, match="kp"):   # the screen would run the policy at gains it was not trained for
+        cli._load_export(stiffer, A1_POLICY)
+    with pytest.raises(ContractError, match="not joints of the robot"):
+        cli._load_export(_a1(), Path("configs/policies/anymal_c_flat/policy.toml"))
+    with pytest.raises(SystemExit):
+        cli.main(["--config", str(A1_TRAIN)])         # neither --policy nor --checkpoint
+
+
+def _broken(checkpoint: Path, out: Path) -> Path:
+    """The checkpoint with its actor's output bias pushed to +3: every joint target 0.75 rad off, a robot that falls."""
+    c = torch.load(str(checkpoint), weights_only=False)
+    c["actor_state_dict"]["mlp.4.bias"] += 3.0
+    torch.save(c, out)
+    return out
+
+
+def test_select_exports_the_checkpoint_that_falls_least_not_the_last(tmp_path):
+    from deploy.training.robustify import SCREEN_FILE, export_robust, load_robustify_config, robustify, select_checkpoint
+
+    table = "critic_warmup_iterations = 0\n[select]\ntrials = 8\nfrom_checkpoint = 0\n"
+    cfg = load_robustify_config(_robustify_file(tmp_path, table), num_envs=16)
+    cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=1))
+    result = robustify(cfg, progress=False)                    # model_0.pt: one finetuning step off a1_flat
+    last = _broken(result.checkpoint, tmp_path / "run" / "model_5.pt")
+    _broken(result.checkpoint, tmp_path / "run" / "model_9.pt")  # past `last`: a stale file, not a candidate
+    chosen, rows = select_checkpoint(cfg, last, log=lambda _: None)
+    assert [r["checkpoint"] for r in rows] == ["model_0.pt", "model_5.pt"]
+    assert chosen == result.checkpoint and rows[0]["falls"] < rows[1]["falls"] == 8, rows
+    assert json.loads((tmp_path / "run" / SCREEN_FILE).read_text())["chosen"] == "model_0.pt"
+    export_robust(cfg, chosen, rows)
+    card = (tmp_path / "export" / "CARD.md").read_text()
+    assert "Exported `model_0.pt`, the checkpoint that fell least in the batched push screen" in card
+    assert "`model_5.pt` 8" in card
+
+    plain = load_robustify_config(_robustify_file(tmp_path, "critic_warmup_iterations = 0\n"))
+    with pytest.raises(ConfigError, match=r"needs a \[select\] table"):
+        select_checkpoint(plain)
