@@ -48,26 +48,22 @@ def main(argv: list[str]) -> int:
                                 adversary_fraction=args.fraction, anchor_coef=args.anchor_coef,
                                 max_iterations=args.max_iterations, seed=args.seed,
                                 num_envs=args.num_envs, run_dir=args.run_dir, export_dir=args.export_dir)
-    from deploy.training.robustify import export_robust, robustify, select_checkpoint
+    from deploy.training.robustify import CheckpointScreen, export_robust, robustify, select_checkpoint
 
+    selecting = cfg.file.select is not None and not args.no_select and not args.no_export
     if args.select_only:
-        last = None
+        chosen, rows = select_checkpoint(cfg)
     else:
+        screen = CheckpointScreen(cfg) if selecting else None
         try:
-            result = robustify(cfg, progress=not args.no_progress)
+            result = robustify(cfg, progress=not args.no_progress, screen=screen)
         except KeyboardInterrupt:
             return 130
         print(f"locokit robustify: {result.iterations} iterations ({cfg.warmup} critic warm-up), {result.samples:,} "
               f"samples, {result.wall_time_s / 60:.1f} min; checkpoint {result.checkpoint}")
-        last = result.checkpoint
         if args.no_export:
             return 0
-    if cfg.file.select is not None and not args.no_select:
-        chosen, rows = select_checkpoint(cfg, last)
-    elif last is None:
-        raise ConfigError(f"{cfg.path}: --select-only needs a [select] table in the config")
-    else:
-        chosen, rows = last, None
+        chosen, rows = (screen.choose(result.checkpoint), screen.rows) if screen else (result.checkpoint, None)
     written = export_robust(cfg, chosen, rows)
     print("exported: " + ", ".join(str(p) for p in written.values()))
     return 0

@@ -42,12 +42,13 @@ from sim_bridge.batch_env import BatchEnv
 @dataclass(frozen=True, slots=True)
 class SelectSection:
     """[select]: after finetuning, every saved checkpoint from `from_checkpoint` on (and the last) goes through the
-    batched push screen (deploy/training/push_screen.py) and the one that falls least is exported, the later of a
-    tie; without [select] the last checkpoint is."""
+    batched push screen (deploy/training/push_screen.py) as it is saved, and the one that falls least is exported,
+    the later of a tie; without [select] the last checkpoint is."""
 
     trials: int = 1024          # per checkpoint, half constant and half periodic, the same trials for each
     seed: int = 1000            # the screen's: none of eval-policy's, so the choice is made on none of its trials
     from_checkpoint: int = 200  # model_<N>.pt with N >= this (N counts the critic's warm-up iterations)
+    stop_when_none_fall: bool = False  # end the finetune at the first screened checkpoint in which no trial fell
 
     def __post_init__(self) -> None:
         if not (self.trials >= 2 and self.trials % 2 == 0):
@@ -238,7 +239,8 @@ def warm_start_from_export(cfg: RobustifyConfig):
     return load
 
 
-def robustify(cfg: RobustifyConfig, *, progress: bool = True):
+def robustify(cfg: RobustifyConfig, *, progress: bool = True, screen: CheckpointScreen | None = None):
+    """Finetune; `screen` (the [select] screen) sees every checkpoint as it is saved and may end the run early."""
     from deploy.training.trainer import train
 
     env = RobustifyEnv(cfg)
@@ -252,36 +254,66 @@ def robustify(cfg: RobustifyConfig, *, progress: bool = True):
     return train(cfg.train, progress=progress, env=env, warm_start=warm_start,
                  actor_frozen_until=cfg.warmup,
                  infos={"robustify": {"adversary": str(cfg.adversary.path), "policy": str(cfg.policy_contract.path),
-                                      "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}})
+                                      "fraction": cfg.file.adversary_fraction, "warmup": cfg.warmup}},
+                 on_checkpoint=screen)
 
 
 SCREEN_FILE = "push_screen.json"   # in the run directory: the [select] screen's trials, falls and choice
 
 
+class CheckpointScreen:
+    """The [select] screen, called on each checkpoint as it is saved (`train`'s on_checkpoint) or on a finished
+    run's: screens those numbered from `from_checkpoint` on, the same trials for each; True (stop training) at
+    the first in which none fell when `stop_when_none_fall`."""
+
+    def __init__(self, cfg: RobustifyConfig, log: Callable[[str], None] = print) -> None:
+        if cfg.file.select is None:
+            raise ConfigError(f"{cfg.path}: choosing a checkpoint needs a [select] table (trials, seed, "
+                              "from_checkpoint)")
+        self.cfg, self.select, self.log = cfg, cfg.file.select, log
+        self.screen = PushScreen(trials=self.select.trials, seed=self.select.seed)
+        self.rows: list[dict[str, Any]] = []
+
+    def __call__(self, checkpoint: Path) -> bool:
+        if checkpoint_number(checkpoint) < self.select.from_checkpoint:
+            return False
+        with torch.random.fork_rng(devices=[]):   # the screen's actor build must not move the finetune's stream
+            self.rows += screen_checkpoints(self.cfg.train, [checkpoint], self.screen, self.log)
+        if self.select.stop_when_none_fall and self.rows[-1]["falls"] == 0:
+            self.log(f"push screen: none of {self.screen.trials} trials fell in {checkpoint.name}: stop_when_none_fall")
+            return True
+        return False
+
+    def choose(self, last: Path) -> Path:
+        """The checkpoint that fell least, the later of a tie (`last` when none was screened); writes
+        push_screen.json beside the checkpoints."""
+        if not self.rows:
+            self.log(f"push screen: no checkpoint from {self.select.from_checkpoint} on; exporting {last.name}")
+            return last
+        best = min(reversed(self.rows), key=lambda r: r["falls"])   # the first minimum of the reversed: the latest
+        run_dir = last.parent
+        (run_dir / SCREEN_FILE).write_text(json.dumps(
+            {"screen": dataclasses.asdict(self.screen), "robot_push_bound_n": self.cfg.train.robot.max_push_force_n,
+             "rows": self.rows, "chosen": best["checkpoint"]}, indent=1) + "\n")
+        self.log(f"push screen: chose {best['checkpoint']} ({best['falls']} of {self.screen.trials} fell)")
+        return run_dir / best["checkpoint"]
+
+
 def select_checkpoint(cfg: RobustifyConfig, last: Path | None = None,
                       log: Callable[[str], None] = print) -> tuple[Path, list[dict[str, Any]]]:
-    """The [select] screen over the run directory's checkpoints up to `last` (default: the latest there); returns
-    the chosen checkpoint and every row, and writes both to the run directory's push_screen.json."""
-    s = cfg.file.select
-    if s is None:
-        raise ConfigError(f"{cfg.path}: choosing a checkpoint needs a [select] table (trials, seed, from_checkpoint)")
-    run_dir = cfg.train.run_dir
-    found = sorted(run_dir.glob("model_*.pt"), key=checkpoint_number)
+    """The [select] screen over a run directory's checkpoints up to `last` (default: the latest there), as the
+    finetune would have run it; returns the chosen checkpoint and the rows."""
+    screen = CheckpointScreen(cfg, log)
+    found = sorted(cfg.train.run_dir.glob("model_*.pt"), key=checkpoint_number)
     if last is None:
         if not found:
-            raise ConfigError(f"{run_dir}: no model_<N>.pt checkpoints to choose from")
+            raise ConfigError(f"{cfg.train.run_dir}: no model_<N>.pt checkpoints to choose from")
         last = found[-1]
-    n_last = checkpoint_number(last)
-    candidates = [p for p in found if s.from_checkpoint <= checkpoint_number(p) < n_last] + [last]
-    screen = PushScreen(trials=s.trials, seed=s.seed)
-    rows = screen_checkpoints(cfg.train, candidates, screen, log)
-    best = min(reversed(rows), key=lambda r: r["falls"])     # the first minimum of the reversed rows: the latest
-    chosen = run_dir / best["checkpoint"]
-    (run_dir / SCREEN_FILE).write_text(json.dumps({"screen": dataclasses.asdict(screen), "robot_push_bound_n":
-                                                   cfg.train.robot.max_push_force_n, "rows": rows,
-                                                   "chosen": best["checkpoint"]}, indent=1) + "\n")
-    log(f"push screen: chose {chosen.name} ({best['falls']} of {s.trials} fell)")
-    return chosen, rows
+    for path in [p for p in found if checkpoint_number(p) < checkpoint_number(last)] + [last]:
+        if screen(path):
+            last = path
+            break
+    return screen.choose(last), screen.rows
 
 
 def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, Any]]) -> str:

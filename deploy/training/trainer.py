@@ -117,13 +117,14 @@ def _restore_rng(env: Any, state: dict[str, Any] | None) -> None:
 def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True,
           echo: Callable[[str], None] | None = None, env: RslVecEnv | None = None,
           warm_start: Callable[[OnPolicyRunner], None] | None = None, actor_frozen_until: int = 0,
-          infos: dict[str, Any] | None = None) -> TrainResult:
+          infos: dict[str, Any] | None = None, on_checkpoint: Callable[[Path], bool] | None = None) -> TrainResult:
     """Train `cfg.runner.max_iterations` iterations (from a checkpoint's iteration + 1 with `resume`).
 
     Writes the run directory described in the module docstring; returns the final checkpoint.
     Finetuning (`locokit robustify`) passes its own environment, a `warm_start` that loads the networks into
     the fresh runner, and `actor_frozen_until`: iterations before it train the critic alone.
-    `infos` go into every checkpoint's infos.
+    `infos` go into every checkpoint's infos. `on_checkpoint` is called with each checkpoint as it is saved;
+    True ends the training there (robustify's [select] screen).
     """
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.num_threads)
@@ -196,6 +197,9 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
                 echo(format_line(line))
             if it % cfg.runner.save_interval == 0 or it == total_it - 1:
                 checkpoint = save(it)
+                if on_checkpoint is not None and on_checkpoint(checkpoint):
+                    echo(f"stopped early, after iteration {it} ({checkpoint.name})")
+                    break
     except KeyboardInterrupt:  # keep what was learned: a checkpoint of the last finished iteration
         if line and checkpoint != run_dir / f"model_{line['iteration']}.pt":  # not saved yet
             checkpoint = save(line["iteration"])
@@ -203,8 +207,8 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         raise
     finally:
         bar.close()
-    return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=total_it, samples=samples,
-                       wall_time_s=wall, last=line)
+    return TrainResult(run_dir=run_dir, checkpoint=checkpoint, iterations=line.get("iteration", total_it - 1) + 1,
+                       samples=samples, wall_time_s=wall, last=line)
 
 
 def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str) -> tuple[int, int, float]:

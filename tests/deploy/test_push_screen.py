@@ -41,7 +41,7 @@ def test_the_screen_runs_the_daemons_trials_on_the_nominal_robot():
 
 
 def test_the_pushes_reach_the_robot_and_the_falls_are_counted():
-    """The committed push-robust A1 walks its trials at the bound; eight times the bound (forces U(0, 8 x bound)) throws most."""
+    """The committed push-robust A1 walks its trials at the bound; forces up to eight times it throw most."""
     cfg, policy = _a1(), _policy()
     at_bound = screen_pushes(cfg, policy, PushScreen(trials=16, duration_s=4.0))
     too_hard = screen_pushes(cfg, policy, PushScreen(trials=16, duration_s=4.0, force_scale=8.0))
@@ -71,7 +71,13 @@ def _broken(checkpoint: Path, out: Path) -> Path:
 
 
 def test_select_exports_the_checkpoint_that_falls_least_not_the_last(tmp_path):
-    from deploy.training.robustify import SCREEN_FILE, export_robust, load_robustify_config, robustify, select_checkpoint
+    from deploy.training.robustify import (
+        SCREEN_FILE,
+        export_robust,
+        load_robustify_config,
+        robustify,
+        select_checkpoint,
+    )
 
     table = "critic_warmup_iterations = 0\n[select]\ntrials = 8\nfrom_checkpoint = 0\n"
     cfg = load_robustify_config(_robustify_file(tmp_path, table), num_envs=16)
@@ -91,3 +97,24 @@ def test_select_exports_the_checkpoint_that_falls_least_not_the_last(tmp_path):
     plain = load_robustify_config(_robustify_file(tmp_path, "critic_warmup_iterations = 0\n"))
     with pytest.raises(ConfigError, match=r"needs a \[select\] table"):
         select_checkpoint(plain)
+
+
+def test_the_screen_during_a_finetune_stops_it_at_a_clean_checkpoint_and_leaves_its_stream_alone(tmp_path):
+    from deploy.training.robustify import CheckpointScreen, load_robustify_config, robustify
+
+    def run(table: str, name: str):
+        cfg = load_robustify_config(_robustify_file(tmp_path / name, "critic_warmup_iterations = 0\n" + table),
+                                    num_envs=16, max_iterations=3)
+        cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=1))
+        screen = CheckpointScreen(cfg, log=lambda _: None) if cfg.file.select else None
+        return robustify(cfg, progress=False, screen=screen), screen
+
+    plain, _ = run("", "plain")
+    watched, screen = run("[select]\ntrials = 8\nfrom_checkpoint = 0\n", "watched")
+    assert [r["checkpoint"] for r in screen.rows] == ["model_0.pt", "model_2.pt"]
+    a, b = (torch.load(str(r.checkpoint), weights_only=False)["actor_state_dict"] for r in (plain, watched))
+    assert all(torch.equal(a[k], b[k]) for k in a)            # screening moved no random draw of the finetune
+    assert screen.rows[0]["falls"] == 0, screen.rows           # one PPO step off the push-trained a1_flat: none fall
+    stopped, screen = run("[select]\ntrials = 8\nfrom_checkpoint = 0\nstop_when_none_fall = true\n", "stopped")
+    assert stopped.iterations == 1 and stopped.checkpoint.name == "model_0.pt"
+    assert len((tmp_path / "stopped" / "run" / "progress.jsonl").read_text().splitlines()) == 1
