@@ -316,13 +316,25 @@ def select_checkpoint(cfg: RobustifyConfig, last: Path | None = None,
     return screen.choose(last), screen.rows
 
 
+def _finetuned(cfg: RobustifyConfig, checkpoint: Path) -> str:
+    """The finetuning iterations behind `checkpoint` (of the config's, when it is not the last)."""
+    from deploy.training.export import checkpoint_infos
+
+    it = checkpoint_infos(checkpoint).get("iteration")
+    done = it + 1 - cfg.warmup if it is not None else cfg.file.max_iterations
+    return str(done) if done == cfg.file.max_iterations else f"{done} (of up to {cfg.file.max_iterations})"
+
+
 def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, Any]]) -> str:
     s = cfg.file.select
     table = ", ".join(f"`{r['checkpoint']}` {r['falls']}" for r in rows)
+    stopped = s.stop_when_none_fall and rows[-1]["checkpoint"] == checkpoint.name and rows[-1]["falls"] == 0
     return (f"\nExported `{checkpoint.name}`, the checkpoint that fell least in the batched push screen "
             f"(deploy/training/push_screen.py: {s.trials} trials of the daemon's push suite in the training physics, "
             f"half constant and half at 0.5 Hz, up to the robot's {cfg.train.robot.max_push_force_n:g} N, seed "
-            f"{s.seed}; the later of a tie). Falls per checkpoint: {table}.\n")
+            f"{s.seed}; the later of a tie)" + ("; the finetune stopped there, none of them having fallen "
+                                                 "(`stop_when_none_fall`)" if stopped else "")
+            + f". Falls per screened checkpoint: {table}.\n")
 
 
 def _symmetry_words(s: SymmetrySection) -> str:
@@ -355,7 +367,7 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path,
     text += (f"\nRobustified from `{start_file.name}` in `{start_file.parent.name}` against "
              f"`{cfg.adversary.path.parent.name}/{cfg.adversary.path.name}`: {cfg.file.adversary_fraction:.0%} of the "
              f"environments attacked (envelope × {cfg.file.envelope_scale:g}), {cfg.warmup} critic warm-up "
-             f"iterations then {cfg.file.max_iterations} of finetuning at learning rate {cfg.file.learning_rate:g} "
+             f"iterations then {_finetuned(cfg, checkpoint)} of finetuning at learning rate {cfg.file.learning_rate:g} "
              f"({cfg.file.schedule} schedule), "
              f"initial action std {cfg.file.init_std:g}, the task's pushes up to "
              f"{cfg.train.task.max_push_force_n:g} N ({cfg.file.push_force_scale:g} × the robot's bound)"

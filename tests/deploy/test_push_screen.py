@@ -92,7 +92,7 @@ def test_select_exports_the_checkpoint_that_falls_least_not_the_last(tmp_path):
     export_robust(cfg, chosen, rows)
     card = (tmp_path / "export" / "CARD.md").read_text()
     assert "Exported `model_0.pt`, the checkpoint that fell least in the batched push screen" in card
-    assert "`model_5.pt` 8" in card
+    assert "`model_5.pt` 8" in card and "then 1 of finetuning" in card
 
     plain = load_robustify_config(_robustify_file(tmp_path, "critic_warmup_iterations = 0\n"))
     with pytest.raises(ConfigError, match=r"needs a \[select\] table"):
@@ -100,21 +100,24 @@ def test_select_exports_the_checkpoint_that_falls_least_not_the_last(tmp_path):
 
 
 def test_the_screen_during_a_finetune_stops_it_at_a_clean_checkpoint_and_leaves_its_stream_alone(tmp_path):
-    from deploy.training.robustify import CheckpointScreen, load_robustify_config, robustify
+    from deploy.training.robustify import CheckpointScreen, export_robust, load_robustify_config, robustify
 
     def run(table: str, name: str):
         cfg = load_robustify_config(_robustify_file(tmp_path / name, "critic_warmup_iterations = 0\n" + table),
                                     num_envs=16, max_iterations=3)
         cfg = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, num_threads=1))
         screen = CheckpointScreen(cfg, log=lambda _: None) if cfg.file.select else None
-        return robustify(cfg, progress=False, screen=screen), screen
+        return robustify(cfg, progress=False, screen=screen), screen, cfg
 
-    plain, _ = run("", "plain")
-    watched, screen = run("[select]\ntrials = 8\nfrom_checkpoint = 0\n", "watched")
+    plain, _, _ = run("", "plain")
+    watched, screen, _ = run("[select]\ntrials = 8\nfrom_checkpoint = 0\n", "watched")
     assert [r["checkpoint"] for r in screen.rows] == ["model_0.pt", "model_2.pt"]
     a, b = (torch.load(str(r.checkpoint), weights_only=False)["actor_state_dict"] for r in (plain, watched))
     assert all(torch.equal(a[k], b[k]) for k in a)            # screening moved no random draw of the finetune
     assert screen.rows[0]["falls"] == 0, screen.rows           # one PPO step off the push-trained a1_flat: none fall
-    stopped, screen = run("[select]\ntrials = 8\nfrom_checkpoint = 0\nstop_when_none_fall = true\n", "stopped")
+    stopped, screen, cfg = run("[select]\ntrials = 8\nfrom_checkpoint = 0\nstop_when_none_fall = true\n", "stopped")
     assert stopped.iterations == 1 and stopped.checkpoint.name == "model_0.pt"
     assert len((tmp_path / "stopped" / "run" / "progress.jsonl").read_text().splitlines()) == 1
+    export_robust(cfg, screen.choose(stopped.checkpoint), screen.rows)
+    card = (tmp_path / "stopped" / "export" / "CARD.md").read_text()
+    assert "then 1 (of up to 3) of finetuning" in card and "the finetune stopped there" in card
