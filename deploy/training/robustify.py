@@ -34,6 +34,7 @@ from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
 from deploy.training.config import SymmetrySection, TrainConfig, load_train_config
+from deploy.training.export import checkpoint_infos, log_line
 from deploy.training.push_screen import PushScreen, checkpoint_number, screen_checkpoints
 from deploy.training.vec_env import RslVecEnv
 from sim_bridge.batch_env import BatchEnv
@@ -41,9 +42,9 @@ from sim_bridge.batch_env import BatchEnv
 
 @dataclass(frozen=True, slots=True)
 class SelectSection:
-    """[select]: after finetuning, every saved checkpoint from `from_checkpoint` on (and the last) goes through the
-    batched push screen (deploy/training/push_screen.py) as it is saved, and the one that falls least is exported,
-    the later of a tie; without [select] the last checkpoint is."""
+    """[select]: every checkpoint from `from_checkpoint` on goes through the batched push screen
+    (deploy/training/push_screen.py) as it is saved, and the one that falls least is exported, the later of a tie
+    (with `stop_when_none_fall`, the first in which none fell ends the finetune); without [select], the last."""
 
     trials: int = 1024          # per checkpoint, half constant and half periodic, the same trials for each
     seed: int = 1000            # the screen's: none of eval-policy's, so the choice is made on none of its trials
@@ -304,11 +305,15 @@ def select_checkpoint(cfg: RobustifyConfig, last: Path | None = None,
     """The [select] screen over a run directory's checkpoints up to `last` (default: the latest there), as the
     finetune would have run it; returns the chosen checkpoint and the rows."""
     screen = CheckpointScreen(cfg, log)
-    found = sorted(cfg.train.run_dir.glob("model_*.pt"), key=checkpoint_number)
-    if last is None:
-        if not found:
-            raise ConfigError(f"{cfg.train.run_dir}: no model_<N>.pt checkpoints to choose from")
-        last = found[-1]
+    run_dir = cfg.train.run_dir
+    found = sorted(run_dir.glob("model_*.pt"), key=checkpoint_number)
+    if last is None:   # the run's own last checkpoint: a longer earlier run in the directory may have left later ones
+        logged = log_line(run_dir, _last_logged_iteration(run_dir))
+        last = run_dir / f"model_{logged['iteration']}.pt" if logged else None
+        if last is None or not last.is_file():
+            if not found:
+                raise ConfigError(f"{run_dir}: no model_<N>.pt checkpoints to choose from")
+            last = found[-1]
     for path in [p for p in found if checkpoint_number(p) < checkpoint_number(last)] + [last]:
         if screen(path):
             last = path
@@ -318,11 +323,15 @@ def select_checkpoint(cfg: RobustifyConfig, last: Path | None = None,
 
 def _finetuned(cfg: RobustifyConfig, checkpoint: Path) -> str:
     """The finetuning iterations behind `checkpoint` (of the config's, when it is not the last)."""
-    from deploy.training.export import checkpoint_infos
 
     it = checkpoint_infos(checkpoint).get("iteration")
     done = it + 1 - cfg.warmup if it is not None else cfg.file.max_iterations
     return str(done) if done == cfg.file.max_iterations else f"{done} (of up to {cfg.file.max_iterations})"
+
+
+def _last_logged_iteration(run_dir: Path) -> int | None:
+    lines = (run_dir / "progress.jsonl").read_text().splitlines() if (run_dir / "progress.jsonl").is_file() else []
+    return json.loads(lines[-1])["iteration"] if lines else None
 
 
 def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, Any]]) -> str:

@@ -94,6 +94,10 @@ def test_select_exports_the_checkpoint_that_falls_least_not_the_last(tmp_path):
     assert "Exported `model_0.pt`, the checkpoint that fell least in the batched push screen" in card
     assert "`model_5.pt` 8" in card and "then 1 of finetuning" in card
 
+    # --select-only's default end is the run's own last checkpoint (its log's), not a later file left in the dir
+    chosen, rows = select_checkpoint(cfg, log=lambda _: None)
+    assert chosen == result.checkpoint and [r["checkpoint"] for r in rows] == ["model_0.pt"]
+
     plain = load_robustify_config(_robustify_file(tmp_path, "critic_warmup_iterations = 0\n"))
     with pytest.raises(ConfigError, match=r"needs a \[select\] table"):
         select_checkpoint(plain)
