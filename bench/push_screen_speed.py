@@ -43,7 +43,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     train = dataclasses.replace(load_train_config(ROOT / args.train_config), num_threads=1)
-    policy = _load_export(train, ROOT / args.policy)
+    policy, _ = _load_export(train, ROOT / args.policy)
     t0 = time.perf_counter()
     falls = screen_pushes(train, policy, PushScreen(trials=args.screen_trials))
     screen_s = (time.perf_counter() - t0) / args.screen_trials

@@ -137,7 +137,12 @@ def push_trial(cfg: RunConfig, command: Sequence[float], forces: np.ndarray, per
 
 def tracking_grid(cfg: RunConfig, lin_vel_y_max: float = 0.5) -> list[tuple[float, float, float]]:
     """Commands over the policy's ranges: x and yaw at 5 and 3 levels, y at 3 levels within ±lin_vel_y_max."""
-    ranges = command_ranges(cfg)
+    return command_grid(command_ranges(cfg), lin_vel_y_max)
+
+
+def command_grid(ranges: dict[str, tuple[float, float]],
+                 lin_vel_y_max: float = 0.5) -> list[tuple[float, float, float]]:
+    """`tracking_grid` over given command ranges (lin_vel_x, lin_vel_y, ang_vel_z)."""
     xs = np.linspace(*ranges["lin_vel_x"], 5)
     y_lo, y_hi = max(ranges["lin_vel_y"][0], -lin_vel_y_max), min(ranges["lin_vel_y"][1], lin_vel_y_max)
     ys = np.linspace(y_lo, y_hi, 3)

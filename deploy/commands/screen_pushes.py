@@ -23,8 +23,9 @@ def parser() -> argparse.ArgumentParser:
         prog="locokit screen-pushes",
         description="Falls of a policy in the paper's push trials (half constant random pushes, half random pushes "
         "at 0.5 Hz, up to the robot's push bound, random commands in ±0.5), run all at once in the training physics "
-        "on the robot's nominal model: a fast ranking of policies or checkpoints. The daemon's trials "
-        "(`locokit eval-policy --suite push`) remain the measure; see docs/training.md for how the two agree.",
+        "on the robot's nominal model, and its tracking RMSE over eval-policy's 45-command grid, batched the same "
+        "way: a fast ranking of policies or checkpoints. The daemon's trials (`locokit eval-policy`) remain the "
+        "measure; see docs/training.md for how the two agree.",
     )
     p.add_argument("--config", required=True, type=Path,
                    help="the training config the policy was trained with (robot, gains, action scale), e.g. "
@@ -46,24 +47,31 @@ def main(argv: list[str]) -> int:
         screen = PushScreen(trials=args.trials, seed=args.seed)
     except ValueError as exc:
         raise ConfigError(f"--trials/--seed: {exc}") from None
-    from deploy.training.push_screen import screen_checkpoints, screen_pushes
+    from deploy.training.push_screen import screen_checkpoints, screen_pushes, screen_tracking
 
-    if args.checkpoint:
-        rows = screen_checkpoints(cfg, args.checkpoint, screen)
+    if args.checkpoint:   # a checkpoint's deployed commands are its training task's
+        t = cfg.task
+        ranges = {"lin_vel_x": t.lin_vel_x, "lin_vel_y": t.lin_vel_y, "ang_vel_z": t.ang_vel_z}
+        rows = screen_checkpoints(cfg, args.checkpoint, screen, ranges)
     else:
-        policy = _load_export(cfg, args.policy)
+        policy, ranges = _load_export(cfg, args.policy)
         falls = screen_pushes(cfg, policy, screen)
-        rows = [{"policy": str(args.policy), "falls": falls["constant"] + falls["periodic"], **falls}]
+        tracking = screen_tracking(cfg, policy, ranges)
+        rows = [{"policy": str(args.policy), "falls": falls["constant"] + falls["periodic"], **falls,
+                 "tracking": tracking}]
         print(f"push screen: {args.policy}: {rows[0]['falls']} of {screen.trials} trials fell (constant "
-              f"{falls['constant']}, periodic {falls['periodic']})")
+              f"{falls['constant']}, periodic {falls['periodic']}); tracking RMSE {tracking['rmse_lin']:.3f} m/s, "
+              f"{tracking['rmse_yaw']:.3f} rad/s over {tracking['commands']} commands ({tracking['falls']} fell)")
     if args.json:
         args.json.write_text(json.dumps({"config": str(args.config), "screen": dataclasses.asdict(screen),
                                          "rows": rows}, indent=1, default=str) + "\n")
     return 0
 
 
-def _load_export(cfg: TrainConfig, contract_path: Path) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The export's TorchScript network, refused if its contract's gains or scale are not the config's task's."""
+def _load_export(cfg: TrainConfig, contract_path: Path) -> tuple[Callable[[torch.Tensor], torch.Tensor],
+                                                                  dict[str, tuple[float, float]]]:
+    """The export's TorchScript network and its contract's command ranges, refused if its contract's gains or
+    scale are not the config's task's."""
     from deploy.contract import load_contract
 
     t, r = cfg.task, cfg.robot
@@ -77,4 +85,4 @@ def _load_export(cfg: TrainConfig, contract_path: Path) -> Callable[[torch.Tenso
                             f"are not {cfg.path.name}'s task (kp {t.kp}, kd {t.kd}, action_scale {t.action_scale})")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=DeprecationWarning)
-        return torch.jit.load(str(c.policy_file), map_location="cpu").eval()
+        return torch.jit.load(str(c.policy_file), map_location="cpu").eval(), dict(c.command_ranges)

@@ -95,6 +95,37 @@ def screen_pushes(cfg: TrainConfig, policy: Policy, screen: PushScreen = PushScr
             "trials_per_kind": n // 2}
 
 
+def screen_tracking(cfg: TrainConfig, policy: Policy, ranges: dict[str, tuple[float, float]], settle_s: float = 3.0,
+                    duration_s: float = 5.0) -> dict[str, float]:
+    """`eval-policy`'s tracking suite in the batch environment: its 45-command grid over `ranges` (the policy's
+    deployed command ranges), all at once on the nominal robot; RMSE of the base-frame (vx, vy) and yaw rate
+    against each command over the `duration_s` after `settle_s`, as the daemon's suite computes it.
+
+    Returns {"rmse_lin": m/s, "rmse_yaw": rad/s, "falls": n, "commands": 45}.
+    """
+    from deploy.policy_eval import command_grid
+
+    r, grid = cfg.robot, np.array(command_grid(ranges))
+    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles, screen_task(cfg.task, len(grid), r.fall_tilt_deg),
+                   seed=0, nthread=cfg.num_threads)
+    env.reset()
+    env.commands[:] = grid
+    obs = env.compute_observations()
+    settle, steps = round(settle_s / env.dt), round(duration_s / env.dt)
+    lin_sq, yaw_sq, fell = np.zeros(len(grid)), np.zeros(len(grid)), np.zeros(len(grid), dtype=bool)
+    with torch.inference_mode():
+        for i in range(settle + steps):
+            obs, _, _, _ = env.step(policy(torch.from_numpy(obs)).numpy())
+            fell |= env.fell
+            if i >= settle:
+                lin_b, ang_b = env.base_velocities()
+                lin_sq += np.sum((lin_b[:, :2] - grid[:, :2]) ** 2, axis=1)
+                yaw_sq += (ang_b[:, 2] - grid[:, 2]) ** 2
+    n = steps * len(grid)
+    return {"rmse_lin": float(np.sqrt(lin_sq.sum() / n)), "rmse_yaw": float(np.sqrt(yaw_sq.sum() / n)),
+            "falls": int(fell.sum()), "commands": len(grid)}
+
+
 def checkpoint_number(path: Path) -> int:
     """N of an rsl_rl `model_<N>.pt`."""
     try:
@@ -104,15 +135,23 @@ def checkpoint_number(path: Path) -> int:
 
 
 def screen_checkpoints(cfg: TrainConfig, checkpoints: Sequence[Path], screen: PushScreen,
+                       ranges: dict[str, tuple[float, float]] | None = None,
                        log: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Each checkpoint's deterministic actor through the same screen (same trials); one row per checkpoint."""
+    """Each checkpoint's deterministic actor through the same screen (same trials), and through the tracking grid
+    over `ranges` when given; one row per checkpoint."""
     from deploy.training.trainer import load_actor
 
     rows = []
     for path in checkpoints:
         t0 = time.perf_counter()
-        falls = screen_pushes(cfg, load_actor(cfg, path), screen)
+        actor = load_actor(cfg, path)
+        falls = screen_pushes(cfg, actor, screen)
         rows.append({"checkpoint": path.name, "falls": falls["constant"] + falls["periodic"], **falls})
+        words = ""
+        if ranges is not None:
+            tracking = screen_tracking(cfg, actor, ranges)
+            rows[-1]["tracking"] = tracking
+            words = f"; tracking RMSE {tracking['rmse_lin']:.3f} m/s, {tracking['rmse_yaw']:.3f} rad/s"
         log(f"push screen: {path.name}: {rows[-1]['falls']} of {screen.trials} trials fell (constant "
-            f"{falls['constant']}, periodic {falls['periodic']}), {time.perf_counter() - t0:.0f} s")
+            f"{falls['constant']}, periodic {falls['periodic']}){words}, {time.perf_counter() - t0:.0f} s")
     return rows

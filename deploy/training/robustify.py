@@ -50,12 +50,17 @@ class SelectSection:
     seed: int = 1000            # the screen's: none of eval-policy's, so the choice is made on none of its trials
     from_checkpoint: int = 200  # model_<N>.pt with N >= this (N counts the critic's warm-up iterations)
     stop_when_none_fall: bool = False  # end the finetune at the first screened checkpoint in which no trial fell
+    # > 0: a checkpoint whose batched tracking RMSE (eval-policy's 45-command grid, m/s) is above this is not
+    # stopped at, nor chosen while another is under it; 0: tracking is measured and reported only
+    max_tracking_rmse: float = 0.0
 
     def __post_init__(self) -> None:
         if not (self.trials >= 2 and self.trials % 2 == 0):
             raise ValueError(f"trials: expected an even number >= 2 (half of each kind), got {self.trials}")
         if self.from_checkpoint < 0:
             raise ValueError(f"from_checkpoint: expected >= 0, got {self.from_checkpoint}")
+        if self.max_tracking_rmse < 0:
+            raise ValueError(f"max_tracking_rmse: expected >= 0 m/s (0: off), got {self.max_tracking_rmse}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -279,11 +284,17 @@ class CheckpointScreen:
         if checkpoint_number(checkpoint) < self.select.from_checkpoint:
             return False
         with torch.random.fork_rng(devices=[]):   # the screen's actor build must not move the finetune's stream
-            self.rows += screen_checkpoints(self.cfg.train, [checkpoint], self.screen, self.log)
-        if self.select.stop_when_none_fall and self.rows[-1]["falls"] == 0:
+            self.rows += screen_checkpoints(self.cfg.train, [checkpoint], self.screen,
+                                            self.cfg.policy_contract.command_ranges, self.log)
+        row = self.rows[-1]
+        if self.select.stop_when_none_fall and row["falls"] == 0 and self._tracks(row):
             self.log(f"push screen: none of {self.screen.trials} trials fell in {checkpoint.name}: stop_when_none_fall")
             return True
         return False
+
+    def _tracks(self, row: dict[str, Any]) -> bool:
+        limit = self.select.max_tracking_rmse
+        return limit <= 0 or row["tracking"]["rmse_lin"] <= limit
 
     def choose(self, last: Path) -> Path:
         """The checkpoint that fell least, the later of a tie (`last` when none was screened); writes
@@ -291,7 +302,8 @@ class CheckpointScreen:
         if not self.rows:
             self.log(f"push screen: no checkpoint from {self.select.from_checkpoint} on; exporting {last.name}")
             return last
-        best = min(reversed(self.rows), key=lambda r: r["falls"])   # the first minimum of the reversed: the latest
+        tracking = [r for r in self.rows if self._tracks(r)] or self.rows
+        best = min(reversed(tracking), key=lambda r: r["falls"])   # the first minimum of the reversed: the latest
         run_dir = last.parent
         (run_dir / SCREEN_FILE).write_text(json.dumps(
             {"screen": dataclasses.asdict(self.screen), "robot_push_bound_n": self.cfg.train.robot.max_push_force_n,
@@ -336,12 +348,17 @@ def _last_logged_iteration(run_dir: Path) -> int | None:
 
 def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, Any]]) -> str:
     s = cfg.file.select
-    table = ", ".join(f"`{r['checkpoint']}` {r['falls']}" for r in rows)
-    stopped = s.stop_when_none_fall and rows[-1]["checkpoint"] == checkpoint.name and rows[-1]["falls"] == 0
+    table = ", ".join(f"`{r['checkpoint']}` {r['falls']}" + (f" (tracking {r['tracking']['rmse_lin']:.3f} m/s)"
+                                                             if "tracking" in r else "") for r in rows)
+    last = rows[-1]
+    stopped = (s.stop_when_none_fall and last["checkpoint"] == checkpoint.name and last["falls"] == 0
+               and (s.max_tracking_rmse <= 0 or last["tracking"]["rmse_lin"] <= s.max_tracking_rmse))
     return (f"\nExported `{checkpoint.name}`, the checkpoint that fell least in the batched push screen "
             f"(deploy/training/push_screen.py: {s.trials} trials of the daemon's push suite in the training physics, "
             f"half constant and half at 0.5 Hz, up to the robot's {cfg.train.robot.max_push_force_n:g} N, seed "
-            f"{s.seed}; the later of a tie)" + ("; the finetune stopped there, none of them having fallen "
+            f"{s.seed}; the later of a tie"
+            + (f"; among those tracking within {s.max_tracking_rmse:g} m/s" if s.max_tracking_rmse > 0 else "")
+            + ")" + ("; the finetune stopped there, none of them having fallen "
                                                  "(`stop_when_none_fall`)" if stopped else "")
             + f". Falls per screened checkpoint: {table}.\n")
 

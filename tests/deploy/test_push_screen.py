@@ -125,3 +125,35 @@ def test_the_screen_during_a_finetune_stops_it_at_a_clean_checkpoint_and_leaves_
     export_robust(cfg, screen.choose(stopped.checkpoint), screen.rows)
     card = (tmp_path / "stopped" / "export" / "CARD.md").read_text()
     assert "then 1 (of up to 3) of finetuning" in card and "the finetune stopped there" in card
+
+
+@pytest.mark.parametrize(("train", "policy"),
+                         [("a1_flat", "a1_flat_push"), ("anymal_c_flat_700", "anymal_c_flat_700_push")])
+def test_the_batched_tracking_grid_gives_the_daemons_tracking_figures(train, policy):
+    """The same 45 commands as eval-policy's tracking suite, all at once: the RMSE its evaluation.json recorded."""
+    from deploy.training.push_screen import screen_tracking
+
+    cfg = dataclasses.replace(load_train_config(f"configs/train/{train}.toml"), num_threads=1)
+    net, ranges = cli._load_export(cfg, Path(f"configs/policies/{policy}/policy.toml"))
+    daemon = json.loads(Path(f"configs/policies/{policy}/evaluation.json").read_text())["tracking"]
+    batched = screen_tracking(cfg, net, ranges)
+    assert batched["commands"] == daemon["commands"] == 45 and batched["falls"] == daemon["falls"] == 0
+    assert batched["rmse_lin"] == pytest.approx(daemon["rmse_lin"], abs=0.005)
+    assert batched["rmse_yaw"] == pytest.approx(daemon["rmse_yaw"], abs=0.005)
+
+
+def test_a_tracking_limit_rules_out_the_checkpoints_that_track_worse(tmp_path):
+    from deploy.training.robustify import CheckpointScreen, load_robustify_config
+
+    rows = [{"checkpoint": "model_0.pt", "falls": 0, "tracking": {"rmse_lin": 0.20}},
+            {"checkpoint": "model_5.pt", "falls": 3, "tracking": {"rmse_lin": 0.12}},
+            {"checkpoint": "model_9.pt", "falls": 5, "tracking": {"rmse_lin": 0.13}}]
+    (tmp_path / "run").mkdir(parents=True)
+    last = tmp_path / "run" / "model_9.pt"
+    for limit, expected in ((0.0, "model_0.pt"), (0.15, "model_5.pt"), (0.05, "model_0.pt")):  # none under: all
+        cfg = load_robustify_config(_robustify_file(tmp_path, f"[select]\nmax_tracking_rmse = {limit}\n"))
+        screen = CheckpointScreen(cfg, log=lambda _: None)
+        screen.rows = rows
+        assert screen.choose(last).name == expected, limit
+    with pytest.raises(ConfigError, match="max_tracking_rmse"):
+        load_robustify_config(_robustify_file(tmp_path, "[select]\nmax_tracking_rmse = -1.0\n"))
