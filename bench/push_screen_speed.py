@@ -25,11 +25,10 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from deploy.commands.screen_pushes import _load_export  # noqa: E402
 from deploy.config import load_run_config  # noqa: E402
 from deploy.policy_eval import EvalSettings, evaluate_pushes  # noqa: E402
 from deploy.training.config import load_train_config  # noqa: E402
-from deploy.training.push_screen import PushScreen, screen_pushes  # noqa: E402
+from deploy.training.push_screen import PushScreen, load_screen_policy, screen_pushes  # noqa: E402
 
 
 def main() -> None:
@@ -43,7 +42,7 @@ def main() -> None:
     torch.set_num_threads(1)
 
     train = dataclasses.replace(load_train_config(ROOT / args.train_config), num_threads=1)
-    policy, _ = _load_export(train, ROOT / args.policy)
+    policy, _ = load_screen_policy(train, ROOT / args.policy)
     t0 = time.perf_counter()
     falls = screen_pushes(train, policy, PushScreen(trials=args.screen_trials))
     screen_s = (time.perf_counter() - t0) / args.screen_trials

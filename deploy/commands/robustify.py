@@ -50,10 +50,10 @@ def main(argv: list[str]) -> int:
                                 num_envs=args.num_envs, run_dir=args.run_dir, export_dir=args.export_dir)
     from deploy.training.robustify import CheckpointScreen, export_robust, robustify, select_checkpoint
 
-    selecting = cfg.file.select is not None and not args.no_select and not args.no_export
     if args.select_only:
         chosen, rows = select_checkpoint(cfg)
     else:
+        selecting = cfg.file.select is not None and not args.no_select and not args.no_export
         screen = CheckpointScreen(cfg) if selecting else None
         try:
             result = robustify(cfg, progress=not args.no_progress, screen=screen)

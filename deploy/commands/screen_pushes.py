@@ -5,17 +5,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import warnings
-from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-import torch
-
-from bus.errors import ConfigError, ContractError
-from deploy.training.config import TrainConfig, load_train_config
-from deploy.training.push_screen import PushScreen
-from sim_bridge.batch_env import BatchEnv
+from bus.errors import ConfigError
+from deploy.training.config import load_train_config
+from deploy.training.push_screen import PushScreen, load_screen_policy, screen_checkpoints, screen_policy
 
 
 def parser() -> argparse.ArgumentParser:
@@ -47,42 +41,14 @@ def main(argv: list[str]) -> int:
         screen = PushScreen(trials=args.trials, seed=args.seed)
     except ValueError as exc:
         raise ConfigError(f"--trials/--seed: {exc}") from None
-    from deploy.training.push_screen import screen_checkpoints, screen_pushes, screen_tracking
-
     if args.checkpoint:   # a checkpoint's deployed commands are its training task's
         t = cfg.task
         ranges = {"lin_vel_x": t.lin_vel_x, "lin_vel_y": t.lin_vel_y, "ang_vel_z": t.ang_vel_z}
         rows = screen_checkpoints(cfg, args.checkpoint, screen, ranges)
     else:
-        policy, ranges = _load_export(cfg, args.policy)
-        falls = screen_pushes(cfg, policy, screen)
-        tracking = screen_tracking(cfg, policy, ranges)
-        rows = [{"policy": str(args.policy), "falls": falls["constant"] + falls["periodic"], **falls,
-                 "tracking": tracking}]
-        print(f"push screen: {args.policy}: {rows[0]['falls']} of {screen.trials} trials fell (constant "
-              f"{falls['constant']}, periodic {falls['periodic']}); tracking RMSE {tracking['rmse_lin']:.3f} m/s, "
-              f"{tracking['rmse_yaw']:.3f} rad/s over {tracking['commands']} commands ({tracking['falls']} fell)")
+        policy, ranges = load_screen_policy(cfg, args.policy)
+        rows = [{"policy": str(args.policy), **screen_policy(cfg, policy, screen, ranges, str(args.policy))}]
     if args.json:
         args.json.write_text(json.dumps({"config": str(args.config), "screen": dataclasses.asdict(screen),
                                          "rows": rows}, indent=1, default=str) + "\n")
     return 0
-
-
-def _load_export(cfg: TrainConfig, contract_path: Path) -> tuple[Callable[[torch.Tensor], torch.Tensor],
-                                                                  dict[str, tuple[float, float]]]:
-    """The export's TorchScript network and its contract's command ranges, refused if its contract's gains or
-    scale are not the config's task's."""
-    from deploy.contract import load_contract
-
-    t, r = cfg.task, cfg.robot
-    c = load_contract(contract_path, r.joint_names, t.decimation * r.model.physics_dt_s)
-    if c.format != "torchscript" or c.recurrent or c.obs_dim != BatchEnv.num_obs:
-        raise ContractError(f"{contract_path}: expected a TorchScript, feed-forward policy on the batch env's "
-                            f"{BatchEnv.num_obs}-value observation; got {c.format}, recurrent={c.recurrent}, "
-                            f"obs_dim {c.obs_dim}")
-    if not (np.allclose(c.kp, t.kp) and np.allclose(c.kd, t.kd) and np.isclose(c.action_scale, t.action_scale)):
-        raise ContractError(f"{contract_path}: kp {c.kp.tolist()}, kd {c.kd.tolist()}, action_scale {c.action_scale} "
-                            f"are not {cfg.path.name}'s task (kp {t.kp}, kd {t.kd}, action_scale {t.action_scale})")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=DeprecationWarning)
-        return torch.jit.load(str(c.policy_file), map_location="cpu").eval(), dict(c.command_ranges)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bus.errors import ConfigError
+from bus.errors import ConfigError, ContractError
 from deploy.training.config import TrainConfig
 from sim_bridge.batch_env import BatchEnv, TaskConfig
 
@@ -136,24 +137,44 @@ def checkpoint_number(path: Path) -> int:
         raise ConfigError(f"{path}: expected a checkpoint named model_<iteration>.pt") from None
 
 
+def screen_policy(cfg: TrainConfig, policy: Policy, screen: PushScreen, ranges: dict[str, tuple[float, float]],
+                  name: str, log: Callable[[str], None] = print) -> dict[str, Any]:
+    """One policy through the push screen and the tracking grid over `ranges`: its row, logged under `name`."""
+    t0 = time.perf_counter()
+    falls = screen_pushes(cfg, policy, screen)
+    tracking = screen_tracking(cfg, policy, ranges)
+    row = {"falls": falls["constant"] + falls["periodic"], **falls, "tracking": tracking}
+    log(f"push screen: {name}: {row['falls']} of {screen.trials} trials fell (constant {falls['constant']}, "
+        f"periodic {falls['periodic']}); tracking RMSE {tracking['rmse_lin']:.3f} m/s, {tracking['rmse_yaw']:.3f} "
+        f"rad/s over {tracking['commands']} commands ({tracking['falls']} fell), {time.perf_counter() - t0:.0f} s")
+    return row
+
+
 def screen_checkpoints(cfg: TrainConfig, checkpoints: Sequence[Path], screen: PushScreen,
-                       ranges: dict[str, tuple[float, float]] | None = None,
-                       log: Callable[[str], None] = print) -> list[dict[str, Any]]:
-    """Each checkpoint's deterministic actor through the same screen (same trials), and through the tracking grid
-    over `ranges` when given; one row per checkpoint."""
+                       ranges: dict[str, tuple[float, float]], log: Callable[[str], None] = print
+                       ) -> list[dict[str, Any]]:
+    """Each checkpoint's deterministic actor through `screen_policy` (the same trials for each); a row each."""
     from deploy.training.trainer import load_actor
 
-    rows = []
-    for path in checkpoints:
-        t0 = time.perf_counter()
-        actor = load_actor(cfg, path)
-        falls = screen_pushes(cfg, actor, screen)
-        rows.append({"checkpoint": path.name, "falls": falls["constant"] + falls["periodic"], **falls})
-        words = ""
-        if ranges is not None:
-            tracking = screen_tracking(cfg, actor, ranges)
-            rows[-1]["tracking"] = tracking
-            words = f"; tracking RMSE {tracking['rmse_lin']:.3f} m/s, {tracking['rmse_yaw']:.3f} rad/s"
-        log(f"push screen: {path.name}: {rows[-1]['falls']} of {screen.trials} trials fell (constant "
-            f"{falls['constant']}, periodic {falls['periodic']}){words}, {time.perf_counter() - t0:.0f} s")
-    return rows
+    return [{"checkpoint": path.name, **screen_policy(cfg, load_actor(cfg, path), screen, ranges, path.name, log)}
+            for path in checkpoints]
+
+
+def load_screen_policy(cfg: TrainConfig, contract_path: Path) -> tuple[Policy, dict[str, tuple[float, float]]]:
+    """An export's TorchScript network and its contract's command ranges, refused if the contract is not a
+    feed-forward policy on the batch env's observation or its gains or action scale are not `cfg`'s task's
+    (the screen runs the task's PD)."""
+    from deploy.contract import load_contract
+
+    t, r = cfg.task, cfg.robot
+    c = load_contract(contract_path, r.joint_names, t.decimation * r.model.physics_dt_s)
+    if c.format != "torchscript" or c.recurrent or c.obs_dim != BatchEnv.num_obs:
+        raise ContractError(f"{contract_path}: expected a TorchScript, feed-forward policy on the batch env's "
+                            f"{BatchEnv.num_obs}-value observation; got {c.format}, recurrent={c.recurrent}, "
+                            f"obs_dim {c.obs_dim}")
+    if not (np.allclose(c.kp, t.kp) and np.allclose(c.kd, t.kd) and np.isclose(c.action_scale, t.action_scale)):
+        raise ContractError(f"{contract_path}: kp {c.kp.tolist()}, kd {c.kd.tolist()}, action_scale {c.action_scale} "
+                            f"are not {cfg.path.name}'s task (kp {t.kp}, kd {t.kd}, action_scale {t.action_scale})")
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        return torch.jit.load(str(c.policy_file), map_location="cpu").eval(), dict(c.command_ranges)

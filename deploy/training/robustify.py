@@ -34,7 +34,7 @@ from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
 from deploy.training.config import SymmetrySection, TrainConfig, load_train_config
-from deploy.training.export import checkpoint_infos, log_line
+from deploy.training.export import checkpoint_infos
 from deploy.training.push_screen import PushScreen, checkpoint_number, screen_checkpoints
 from deploy.training.vec_env import RslVecEnv
 from sim_bridge.batch_env import BatchEnv
@@ -61,6 +61,10 @@ class SelectSection:
             raise ValueError(f"from_checkpoint: expected >= 0, got {self.from_checkpoint}")
         if self.max_tracking_rmse < 0:
             raise ValueError(f"max_tracking_rmse: expected >= 0 m/s (0: off), got {self.max_tracking_rmse}")
+
+    def tracks(self, row: dict[str, Any]) -> bool:
+        """A screened checkpoint's row is within `max_tracking_rmse` (always, when it is off)."""
+        return self.max_tracking_rmse <= 0 or row["tracking"]["rmse_lin"] <= self.max_tracking_rmse
 
 
 @dataclass(frozen=True, slots=True)
@@ -287,14 +291,10 @@ class CheckpointScreen:
             self.rows += screen_checkpoints(self.cfg.train, [checkpoint], self.screen,
                                             self.cfg.policy_contract.command_ranges, self.log)
         row = self.rows[-1]
-        if self.select.stop_when_none_fall and row["falls"] == 0 and self._tracks(row):
+        if self.select.stop_when_none_fall and row["falls"] == 0 and self.select.tracks(row):
             self.log(f"push screen: none of {self.screen.trials} trials fell in {checkpoint.name}: stop_when_none_fall")
             return True
         return False
-
-    def _tracks(self, row: dict[str, Any]) -> bool:
-        limit = self.select.max_tracking_rmse
-        return limit <= 0 or row["tracking"]["rmse_lin"] <= limit
 
     def choose(self, last: Path) -> Path:
         """The checkpoint that fell least, the later of a tie (`last` when none was screened); writes
@@ -302,7 +302,7 @@ class CheckpointScreen:
         if not self.rows:
             self.log(f"push screen: no checkpoint from {self.select.from_checkpoint} on; exporting {last.name}")
             return last
-        tracking = [r for r in self.rows if self._tracks(r)] or self.rows
+        tracking = [r for r in self.rows if self.select.tracks(r)] or self.rows
         best = min(reversed(tracking), key=lambda r: r["falls"])   # the first minimum of the reversed: the latest
         run_dir = last.parent
         (run_dir / SCREEN_FILE).write_text(json.dumps(
@@ -320,8 +320,8 @@ def select_checkpoint(cfg: RobustifyConfig, last: Path | None = None,
     run_dir = cfg.train.run_dir
     found = sorted(run_dir.glob("model_*.pt"), key=checkpoint_number)
     if last is None:   # the run's own last checkpoint: a longer earlier run in the directory may have left later ones
-        logged = log_line(run_dir, _last_logged_iteration(run_dir))
-        last = run_dir / f"model_{logged['iteration']}.pt" if logged else None
+        it = _last_logged_iteration(run_dir)
+        last = run_dir / f"model_{it}.pt" if it is not None else None
         if last is None or not last.is_file():
             if not found:
                 raise ConfigError(f"{run_dir}: no model_<N>.pt checkpoints to choose from")
@@ -335,7 +335,6 @@ def select_checkpoint(cfg: RobustifyConfig, last: Path | None = None,
 
 def _finetuned(cfg: RobustifyConfig, checkpoint: Path) -> str:
     """The finetuning iterations behind `checkpoint` (of the config's, when it is not the last)."""
-
     it = checkpoint_infos(checkpoint).get("iteration")
     done = it + 1 - cfg.warmup if it is not None else cfg.file.max_iterations
     return str(done) if done == cfg.file.max_iterations else f"{done} (of up to {cfg.file.max_iterations})"
@@ -348,18 +347,16 @@ def _last_logged_iteration(run_dir: Path) -> int | None:
 
 def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, Any]]) -> str:
     s = cfg.file.select
-    table = ", ".join(f"`{r['checkpoint']}` {r['falls']}" + (f" (tracking {r['tracking']['rmse_lin']:.3f} m/s)"
-                                                             if "tracking" in r else "") for r in rows)
+    table = ", ".join(f"`{r['checkpoint']}` {r['falls']} (tracking {r['tracking']['rmse_lin']:.3f} m/s)" for r in rows)
     last = rows[-1]
-    stopped = (s.stop_when_none_fall and last["checkpoint"] == checkpoint.name and last["falls"] == 0
-               and (s.max_tracking_rmse <= 0 or last["tracking"]["rmse_lin"] <= s.max_tracking_rmse))
+    stopped = s.stop_when_none_fall and last["checkpoint"] == checkpoint.name and last["falls"] == 0 and s.tracks(last)
     return (f"\nExported `{checkpoint.name}`, the checkpoint that fell least in the batched push screen "
             f"(deploy/training/push_screen.py: {s.trials} trials of the daemon's push suite in the training physics, "
             f"half constant and half at 0.5 Hz, up to the robot's {cfg.train.robot.max_push_force_n:g} N, seed "
             f"{s.seed}; the later of a tie"
             + (f"; among those tracking within {s.max_tracking_rmse:g} m/s" if s.max_tracking_rmse > 0 else "")
-            + ")" + ("; the finetune stopped there, none of them having fallen "
-                                                 "(`stop_when_none_fall`)" if stopped else "")
+            + ")" + ("; the finetune stopped there, none of them having fallen (`stop_when_none_fall`)"
+                     if stopped else "")
             + f". Falls per screened checkpoint: {table}.\n")
 
 

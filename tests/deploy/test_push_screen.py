@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import warnings
 from pathlib import Path
 
 import pytest
@@ -14,7 +13,7 @@ import torch
 from bus.errors import ConfigError, ContractError
 from deploy.commands import screen_pushes as cli
 from deploy.training.config import load_train_config
-from deploy.training.push_screen import PushScreen, screen_pushes, screen_task
+from deploy.training.push_screen import PushScreen, load_screen_policy, screen_pushes, screen_task
 from tests.deploy.test_adversary_training import _robustify_file
 
 A1_TRAIN = Path("configs/train/a1_flat.toml")
@@ -26,9 +25,7 @@ def _a1(num_threads: int = 1):
 
 
 def _policy(path: Path = A1_POLICY):
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=DeprecationWarning)
-        return torch.jit.load(str(path.with_suffix(".pt")), map_location="cpu").eval()
+    return load_screen_policy(_a1(), path)[0]
 
 
 def test_the_screen_runs_the_daemons_trials_on_the_nominal_robot():
@@ -55,9 +52,9 @@ def test_bad_screens_and_policies_are_refused(tmp_path):
         PushScreen(trials=7)
     stiffer = dataclasses.replace(_a1(), task=dataclasses.replace(_a1().task, kp=40.0))
     with pytest.raises(ContractError, match="kp"):   # the screen would run the policy at gains it was not trained for
-        cli._load_export(stiffer, A1_POLICY)
+        load_screen_policy(stiffer, A1_POLICY)
     with pytest.raises(ContractError, match="not joints of the robot"):
-        cli._load_export(_a1(), Path("configs/policies/anymal_c_flat/policy.toml"))
+        load_screen_policy(_a1(), Path("configs/policies/anymal_c_flat/policy.toml"))
     with pytest.raises(SystemExit):
         cli.main(["--config", str(A1_TRAIN)])         # neither --policy nor --checkpoint
 
@@ -134,7 +131,7 @@ def test_the_batched_tracking_grid_gives_the_daemons_tracking_figures(train, pol
     from deploy.training.push_screen import screen_tracking
 
     cfg = dataclasses.replace(load_train_config(f"configs/train/{train}.toml"), num_threads=1)
-    net, ranges = cli._load_export(cfg, Path(f"configs/policies/{policy}/policy.toml"))
+    net, ranges = load_screen_policy(cfg, Path(f"configs/policies/{policy}/policy.toml"))
     daemon = json.loads(Path(f"configs/policies/{policy}/evaluation.json").read_text())["tracking"]
     batched = screen_tracking(cfg, net, ranges)
     assert batched["commands"] == daemon["commands"] == 45 and batched["falls"] == daemon["falls"] == 0
