@@ -12,7 +12,8 @@ What differs from the daemon's trials: no stand ramp (the settle starts from the
 the forces of one trial are not those of the daemon's trial of the same index. Measured on ANYmal C's finetunes
 (docs/training.md), the screen ranks policies as the daemon's trials do, at about 1/10 of the time per trial.
 
-`screen_tracking` runs eval-policy's tracking grid the same way; its RMSE is the daemon's to within 0.001 m/s.
+`screen_tracking` runs eval-policy's tracking grid the same way, and `screen_walk` its 60 s walk at 0.4 m/s: the
+RMSE and the mean speed are the daemon's to within 0.001 m/s, so a finetune can stop at issue 3's whole bar.
 """
 
 from __future__ import annotations
@@ -129,6 +130,34 @@ def screen_tracking(cfg: TrainConfig, policy: Policy, ranges: dict[str, tuple[fl
             "falls": int(fell.sum()), "commands": len(grid)}
 
 
+def screen_walk(cfg: TrainConfig, policy: Policy, settle_s: float = 3.0) -> dict[str, Any]:
+    """`eval-policy`'s walk suite in the batch environment: one robot on the nominal model, its walk command
+    (0.4 m/s forward) for its 60 s after `settle_s`; mean base-frame (vx, vy, yaw rate) over those 60 s.
+
+    Returns {"command", "duration_s", "mean_velocity", "speed_error" (m/s, forward), "fell"}.
+    """
+    from deploy.policy_eval import EvalSettings
+
+    r, d = cfg.robot, EvalSettings()
+    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles, screen_task(cfg.task, 1, r.fall_tilt_deg),
+                   seed=0, nthread=1)
+    env.reset()
+    env.commands[:] = d.walk_command
+    obs = env.compute_observations()
+    settle, steps = round(settle_s / env.dt), round(d.walk_duration_s / env.dt)
+    total, fell = np.zeros(3), False
+    with torch.inference_mode():
+        for i in range(settle + steps):
+            obs, _, _, _ = env.step(policy(torch.from_numpy(obs)).numpy())
+            fell |= bool(env.fell[0])
+            if i >= settle:
+                lin_b, ang_b = env.base_velocities()
+                total += (lin_b[0, 0], lin_b[0, 1], ang_b[0, 2])
+    mean = total / steps
+    return {"command": list(d.walk_command), "duration_s": d.walk_duration_s, "mean_velocity": mean.tolist(),
+            "speed_error": float(abs(mean[0] - d.walk_command[0])), "fell": fell}
+
+
 def checkpoint_number(path: Path) -> int:
     """N of an rsl_rl `model_<N>.pt`."""
     try:
@@ -139,14 +168,17 @@ def checkpoint_number(path: Path) -> int:
 
 def screen_policy(cfg: TrainConfig, policy: Policy, screen: PushScreen, ranges: dict[str, tuple[float, float]],
                   name: str, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """One policy through the push screen and the tracking grid over `ranges`: its row, logged under `name`."""
+    """One policy through the push screen, the tracking grid over `ranges` and the walk: its row, logged under
+    `name`."""
     t0 = time.perf_counter()
     falls = screen_pushes(cfg, policy, screen)
-    tracking = screen_tracking(cfg, policy, ranges)
-    row = {"falls": falls["constant"] + falls["periodic"], **falls, "tracking": tracking}
+    tracking, walk = screen_tracking(cfg, policy, ranges), screen_walk(cfg, policy)
+    row = {"falls": falls["constant"] + falls["periodic"], **falls, "tracking": tracking, "walk": walk}
     log(f"push screen: {name}: {row['falls']} of {screen.trials} trials fell (constant {falls['constant']}, "
         f"periodic {falls['periodic']}); tracking RMSE {tracking['rmse_lin']:.3f} m/s, {tracking['rmse_yaw']:.3f} "
-        f"rad/s over {tracking['commands']} commands ({tracking['falls']} fell), {time.perf_counter() - t0:.0f} s")
+        f"rad/s over {tracking['commands']} commands ({tracking['falls']} fell); walk at "
+        f"{walk['command'][0]:g} m/s: {walk['mean_velocity'][0]:.3f} m/s{' (fell)' if walk['fell'] else ''}, "
+        f"{time.perf_counter() - t0:.0f} s")
     return row
 
 

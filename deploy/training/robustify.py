@@ -44,27 +44,39 @@ from sim_bridge.batch_env import BatchEnv
 class SelectSection:
     """[select]: every checkpoint from `from_checkpoint` on goes through the batched push screen
     (deploy/training/push_screen.py) as it is saved, and the one that falls least is exported, the later of a tie
-    (with `stop_when_none_fall`, the first in which none fell ends the finetune); without [select], the last."""
+    (with `stop_when_none_fall`, the first in which none fell ends the finetune); without [select], the last.
+    The limits, each 0 for off, are issue 3's other bars as the screen measures them: a checkpoint outside one is
+    neither stopped at nor chosen while another is within them all."""
 
     trials: int = 1024          # per checkpoint, half constant and half periodic, the same trials for each
     seed: int = 1000            # the screen's: none of eval-policy's, so the choice is made on none of its trials
     from_checkpoint: int = 200  # model_<N>.pt with N >= this (N counts the critic's warm-up iterations)
     stop_when_none_fall: bool = False  # end the finetune at the first screened checkpoint in which no trial fell
-    # > 0: a checkpoint whose batched tracking RMSE (eval-policy's 45-command grid, m/s) is above this is not
-    # stopped at, nor chosen while another is under it; 0: tracking is measured and reported only
-    max_tracking_rmse: float = 0.0
+    max_tracking_rmse: float = 0.0  # m/s: linear RMSE over eval-policy's 45-command tracking grid, batched
+    max_yaw_rmse: float = 0.0       # rad/s: yaw-rate RMSE over the same grid
+    max_walk_error: float = 0.0     # m/s: |mean forward speed - 0.4| in eval-policy's 60 s walk, batched; and no fall
 
     def __post_init__(self) -> None:
         if not (self.trials >= 2 and self.trials % 2 == 0):
             raise ValueError(f"trials: expected an even number >= 2 (half of each kind), got {self.trials}")
         if self.from_checkpoint < 0:
             raise ValueError(f"from_checkpoint: expected >= 0, got {self.from_checkpoint}")
-        if self.max_tracking_rmse < 0:
-            raise ValueError(f"max_tracking_rmse: expected >= 0 m/s (0: off), got {self.max_tracking_rmse}")
+        for key, unit in (("max_tracking_rmse", "m/s"), ("max_yaw_rmse", "rad/s"), ("max_walk_error", "m/s")):
+            if getattr(self, key) < 0:
+                raise ValueError(f"{key}: expected >= 0 {unit} (0: off), got {getattr(self, key)}")
 
-    def tracks(self, row: dict[str, Any]) -> bool:
-        """A screened checkpoint's row is within `max_tracking_rmse` (always, when it is off)."""
-        return self.max_tracking_rmse <= 0 or row["tracking"]["rmse_lin"] <= self.max_tracking_rmse
+    def limits(self) -> list[str]:
+        """The limits that are on, in words."""
+        words = {"max_tracking_rmse": "tracking within {:g} m/s", "max_yaw_rmse": "yaw within {:g} rad/s",
+                 "max_walk_error": "walking within {:g} m/s of 0.4 m/s"}
+        return [w.format(getattr(self, k)) for k, w in words.items() if getattr(self, k) > 0]
+
+    def meets(self, row: dict[str, Any]) -> bool:
+        """A screened checkpoint's row is within every limit that is on."""
+        tracking, walk = row["tracking"], row["walk"]
+        return ((self.max_tracking_rmse <= 0 or tracking["rmse_lin"] <= self.max_tracking_rmse)
+                and (self.max_yaw_rmse <= 0 or tracking["rmse_yaw"] <= self.max_yaw_rmse)
+                and (self.max_walk_error <= 0 or (not walk["fell"] and walk["speed_error"] <= self.max_walk_error)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -291,8 +303,9 @@ class CheckpointScreen:
             self.rows += screen_checkpoints(self.cfg.train, [checkpoint], self.screen,
                                             self.cfg.policy_contract.command_ranges, self.log)
         row = self.rows[-1]
-        if self.select.stop_when_none_fall and row["falls"] == 0 and self.select.tracks(row):
-            self.log(f"push screen: none of {self.screen.trials} trials fell in {checkpoint.name}: stop_when_none_fall")
+        if self.select.stop_when_none_fall and row["falls"] == 0 and self.select.meets(row):
+            self.log(f"push screen: none of {self.screen.trials} trials fell in {checkpoint.name}"
+                     + "".join(f", {w}" for w in self.select.limits()) + ": stop_when_none_fall")
             return True
         return False
 
@@ -302,8 +315,8 @@ class CheckpointScreen:
         if not self.rows:
             self.log(f"push screen: no checkpoint from {self.select.from_checkpoint} on; exporting {last.name}")
             return last
-        tracking = [r for r in self.rows if self.select.tracks(r)] or self.rows
-        best = min(reversed(tracking), key=lambda r: r["falls"])   # the first minimum of the reversed: the latest
+        within = [r for r in self.rows if self.select.meets(r)] or self.rows
+        best = min(reversed(within), key=lambda r: r["falls"])   # the first minimum of the reversed: the latest
         run_dir = last.parent
         (run_dir / SCREEN_FILE).write_text(json.dumps(
             {"screen": dataclasses.asdict(self.screen), "robot_push_bound_n": self.cfg.train.robot.max_push_force_n,
@@ -347,15 +360,17 @@ def _last_logged_iteration(run_dir: Path) -> int | None:
 
 def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, Any]]) -> str:
     s = cfg.file.select
-    table = ", ".join(f"`{r['checkpoint']}` {r['falls']} (tracking {r['tracking']['rmse_lin']:.3f} m/s)" for r in rows)
+    table = ", ".join(f"`{r['checkpoint']}` {r['falls']} (tracking {r['tracking']['rmse_lin']:.3f} m/s, walk "
+                      f"{r['walk']['mean_velocity'][0]:.3f} m/s)" for r in rows)
     last = rows[-1]
-    stopped = s.stop_when_none_fall and last["checkpoint"] == checkpoint.name and last["falls"] == 0 and s.tracks(last)
+    stopped = s.stop_when_none_fall and last["checkpoint"] == checkpoint.name and last["falls"] == 0 and s.meets(last)
+    within = " and it within the limits" if s.limits() else ""
     return (f"\nExported `{checkpoint.name}`, the checkpoint that fell least in the batched push screen "
             f"(deploy/training/push_screen.py: {s.trials} trials of the daemon's push suite in the training physics, "
             f"half constant and half at 0.5 Hz, up to the robot's {cfg.train.robot.max_push_force_n:g} N, seed "
             f"{s.seed}; the later of a tie"
-            + (f"; among those tracking within {s.max_tracking_rmse:g} m/s" if s.max_tracking_rmse > 0 else "")
-            + ")" + ("; the finetune stopped there, none of them having fallen (`stop_when_none_fall`)"
+            + (f"; among those {', '.join(s.limits())}" if s.limits() else "")
+            + ")" + (f"; the finetune stopped there, none of them having fallen{within} (`stop_when_none_fall`)"
                      if stopped else "")
             + f". Falls per screened checkpoint: {table}.\n")
 

@@ -126,31 +126,46 @@ def test_the_screen_during_a_finetune_stops_it_at_a_clean_checkpoint_and_leaves_
 
 @pytest.mark.parametrize(("train", "policy"),
                          [("a1_flat", "a1_flat_push"), ("anymal_c_flat_700", "anymal_c_flat_700_push")])
-def test_the_batched_tracking_grid_gives_the_daemons_tracking_figures(train, policy):
-    """The same 45 commands as eval-policy's tracking suite, all at once: the RMSE its evaluation.json recorded."""
-    from deploy.training.push_screen import screen_tracking
+def test_the_batched_tracking_grid_and_walk_give_the_daemons_figures(train, policy):
+    """The same 45 commands as eval-policy's tracking suite, all at once, and its 60 s walk at 0.4 m/s: the RMSE
+    and the speed its evaluation.json recorded."""
+    from deploy.training.push_screen import screen_tracking, screen_walk
 
     cfg = dataclasses.replace(load_train_config(f"configs/train/{train}.toml"), num_threads=1)
     net, ranges = load_screen_policy(cfg, Path(f"configs/policies/{policy}/policy.toml"))
-    daemon = json.loads(Path(f"configs/policies/{policy}/evaluation.json").read_text())["tracking"]
-    batched = screen_tracking(cfg, net, ranges)
+    evaluation = json.loads(Path(f"configs/policies/{policy}/evaluation.json").read_text())
+    daemon, batched = evaluation["tracking"], screen_tracking(cfg, net, ranges)
     assert batched["commands"] == daemon["commands"] == 45 and batched["falls"] == daemon["falls"] == 0
     assert batched["rmse_lin"] == pytest.approx(daemon["rmse_lin"], abs=0.005)
     assert batched["rmse_yaw"] == pytest.approx(daemon["rmse_yaw"], abs=0.005)
+    daemon, batched = evaluation["walk"], screen_walk(cfg, net)
+    assert batched["command"] == daemon["command"] and batched["duration_s"] == daemon["duration_s"] == 60.0
+    assert not batched["fell"] and not daemon["fell"]
+    assert batched["mean_velocity"] == pytest.approx(daemon["mean_velocity"], abs=0.005)
+    assert batched["speed_error"] == pytest.approx(daemon["speed_error"], abs=0.005)
 
 
-def test_a_tracking_limit_rules_out_the_checkpoints_that_track_worse(tmp_path):
+def test_the_limits_rule_out_the_checkpoints_outside_them(tmp_path):
     from deploy.training.robustify import CheckpointScreen, load_robustify_config
 
-    rows = [{"checkpoint": "model_0.pt", "falls": 0, "tracking": {"rmse_lin": 0.20}},
-            {"checkpoint": "model_5.pt", "falls": 3, "tracking": {"rmse_lin": 0.12}},
-            {"checkpoint": "model_9.pt", "falls": 5, "tracking": {"rmse_lin": 0.13}}]
+    def row(name, falls, lin, yaw, speed, fell=False):
+        return {"checkpoint": name, "falls": falls, "tracking": {"rmse_lin": lin, "rmse_yaw": yaw},
+                "walk": {"mean_velocity": [speed, 0.0, 0.0], "speed_error": abs(speed - 0.4), "fell": fell}}
+
+    rows = [row("model_0.pt", 0, 0.20, 0.10, 0.40), row("model_3.pt", 1, 0.12, 0.25, 0.40),
+            row("model_5.pt", 3, 0.12, 0.10, 0.30), row("model_7.pt", 4, 0.12, 0.10, 0.40, fell=True),
+            row("model_9.pt", 5, 0.13, 0.10, 0.39)]
     (tmp_path / "run").mkdir(parents=True)
     last = tmp_path / "run" / "model_9.pt"
-    for limit, expected in ((0.0, "model_0.pt"), (0.15, "model_5.pt"), (0.05, "model_0.pt")):  # none under: all
-        cfg = load_robustify_config(_robustify_file(tmp_path, f"[select]\nmax_tracking_rmse = {limit}\n"))
+    for limits, expected in (("", "model_0.pt"), ("max_tracking_rmse = 0.15", "model_3.pt"),
+                             ("max_tracking_rmse = 0.15\nmax_yaw_rmse = 0.2", "model_5.pt"),
+                             ("max_yaw_rmse = 0.2\nmax_walk_error = 0.05", "model_0.pt"),
+                             ("max_tracking_rmse = 0.15\nmax_yaw_rmse = 0.2\nmax_walk_error = 0.05", "model_9.pt"),
+                             ("max_tracking_rmse = 0.05", "model_0.pt")):   # none within: all are candidates
+        cfg = load_robustify_config(_robustify_file(tmp_path, f"[select]\n{limits}\n"))
         screen = CheckpointScreen(cfg, log=lambda _: None)
         screen.rows = rows
-        assert screen.choose(last).name == expected, limit
-    with pytest.raises(ConfigError, match="max_tracking_rmse"):
-        load_robustify_config(_robustify_file(tmp_path, "[select]\nmax_tracking_rmse = -1.0\n"))
+        assert screen.choose(last).name == expected, limits
+    for key in ("max_tracking_rmse", "max_yaw_rmse", "max_walk_error"):
+        with pytest.raises(ConfigError, match=key):
+            load_robustify_config(_robustify_file(tmp_path, f"[select]\n{key} = -1.0\n"))
