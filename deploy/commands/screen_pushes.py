@@ -17,8 +17,9 @@ def parser() -> argparse.ArgumentParser:
         prog="locokit screen-pushes",
         description="Falls of a policy in the paper's push trials (half constant random pushes, half random pushes "
         "at 0.5 Hz, up to the robot's push bound, random commands in ±0.5), run all at once in the training physics "
-        "on the robot's nominal model, and its tracking RMSE over eval-policy's 45-command grid, batched the same "
-        "way: a fast ranking of policies or checkpoints. The daemon's trials (`locokit eval-policy`) remain the "
+        "on the robot's nominal model, its tracking RMSE over eval-policy's 45-command grid, batched the same "
+        "way, and its mean speed in eval-policy's 60 s walk at 0.4 m/s: a fast ranking of policies or checkpoints. "
+        "The daemon's trials (`locokit eval-policy`) remain the "
         "measure; see docs/training.md for how the two agree.",
     )
     p.add_argument("--config", required=True, type=Path,
@@ -30,7 +31,7 @@ def parser() -> argparse.ArgumentParser:
     d = PushScreen()
     p.add_argument("--trials", type=int, default=d.trials, help="in all, half of each kind (default: %(default)s)")
     p.add_argument("--seed", type=int, default=d.seed, help="the trials' seed (default: %(default)s)")
-    p.add_argument("--json", type=Path, help="write the falls here as JSON")
+    p.add_argument("--json", type=Path, help="write the falls, the tracking RMSE and the walk here as JSON")
     return p
 
 
