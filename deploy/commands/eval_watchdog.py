@@ -37,7 +37,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--push-trials", type=int, default=40, help="push trials per kind and scale (default 40)")
     p.add_argument("--scales", type=_scales, default=(1.0, 2.5),
                    help="push magnitudes as multiples of max_push_force_n (default 1,2.5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of commands, pushes and sim noise (default 0)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of commands, pushes and sim noise (default 0); walk i runs at seed + i, so nearby "
+                   "seeds share walks: step it by at least --walks for new ones")
     p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
     p.add_argument("--json", type=Path, help="write every trial and the summaries to this JSON file")
     return p
