@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from bus.errors import ConfigError
+from deploy.contract import COMMAND_KEYS
 from deploy.training.config import load_train_config
 from deploy.training.push_screen import PushScreen, load_screen_policy, screen_checkpoints, screen_policy
 
@@ -43,8 +44,7 @@ def main(argv: list[str]) -> int:
     except ValueError as exc:
         raise ConfigError(f"--trials/--seed: {exc}") from None
     if args.checkpoint:   # a checkpoint's deployed commands are its training task's
-        t = cfg.task
-        ranges = {"lin_vel_x": t.lin_vel_x, "lin_vel_y": t.lin_vel_y, "ang_vel_z": t.ang_vel_z}
+        ranges = {k: getattr(cfg.task, k) for k in COMMAND_KEYS}
         rows = screen_checkpoints(cfg, args.checkpoint, screen, ranges)
     else:
         policy, ranges = load_screen_policy(cfg, args.policy)

@@ -67,19 +67,44 @@ def screen_task(task: TaskConfig, num_envs: int, fall_tilt_deg: float) -> TaskCo
         reset_joint_scale=(1.0, 1.0), resampling_time_s=1e6, episode_length_s=1e6, fall_tilt_deg=fall_tilt_deg)
 
 
+def _nominal_env(cfg: TrainConfig, commands: np.ndarray, seed: int, nthread: int) -> tuple[BatchEnv, np.ndarray]:
+    """A robot per row of `commands` (n, 3), on `screen_task`, at the default pose holding its command; with the
+    first observation."""
+    r = cfg.robot
+    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles,
+                   screen_task(cfg.task, len(commands), r.fall_tilt_deg), seed=seed, nthread=nthread)
+    env.reset()
+    env.commands[:] = commands
+    return env, env.compute_observations()
+
+
+def _held_velocities(cfg: TrainConfig, policy: Policy, commands: np.ndarray, settle_s: float, duration_s: float,
+                     nthread: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each robot walks its command for `settle_s` + `duration_s`: the base-frame (vx, vy, yaw rate) of every
+    policy step after `settle_s`, (steps, n, 3), and which robots fell at any time, (n,)."""
+    env, obs = _nominal_env(cfg, commands, seed=0, nthread=nthread)
+    settle, steps = round(settle_s / env.dt), round(duration_s / env.dt)
+    velocities, fell = np.zeros((steps, len(commands), 3)), np.zeros(len(commands), dtype=bool)
+    with torch.inference_mode():
+        for i in range(settle + steps):
+            obs, _, _, _ = env.step(policy(torch.from_numpy(obs)).numpy())
+            fell |= env.fell
+            if i >= settle:
+                lin_b, ang_b = env.base_velocities()
+                velocities[i - settle] = np.column_stack([lin_b[:, :2], ang_b[:, 2]])
+    return velocities, fell
+
+
 def screen_pushes(cfg: TrainConfig, policy: Policy, screen: PushScreen = PushScreen()) -> dict[str, int]:
     """Falls of `policy` (raw observations in, actions out: an export or `load_actor`'s) in each kind of trial.
 
     Returns {"constant": falls, "periodic": falls, "trials_per_kind": n}.
     """
     r, n = cfg.robot, screen.trials
-    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles, screen_task(cfg.task, n, r.fall_tilt_deg),
-                   seed=screen.seed, nthread=cfg.num_threads)
     rng = np.random.default_rng(screen.seed)
     periodic = np.arange(n) >= n // 2
-    env.reset()
-    env.commands[:] = rng.uniform(-1.0, 1.0, (n, 3)) * np.array(screen.command_max)
-    obs = env.compute_observations()
+    env, obs = _nominal_env(cfg, rng.uniform(-1.0, 1.0, (n, 3)) * np.array(screen.command_max), seed=screen.seed,
+                            nthread=cfg.num_threads)
     count = math.ceil(screen.duration_s / screen.period_s)
     heading = rng.uniform(-math.pi, math.pi, (n, count))
     magnitude = rng.uniform(0.0, screen.force_scale * r.max_push_force_n, (n, count))
@@ -109,25 +134,11 @@ def screen_tracking(cfg: TrainConfig, policy: Policy, ranges: dict[str, tuple[fl
     """
     from deploy.policy_eval import command_grid
 
-    r, grid = cfg.robot, np.array(command_grid(ranges))
-    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles, screen_task(cfg.task, len(grid), r.fall_tilt_deg),
-                   seed=0, nthread=cfg.num_threads)
-    env.reset()
-    env.commands[:] = grid
-    obs = env.compute_observations()
-    settle, steps = round(settle_s / env.dt), round(duration_s / env.dt)
-    lin_sq, yaw_sq, fell = np.zeros(len(grid)), np.zeros(len(grid)), np.zeros(len(grid), dtype=bool)
-    with torch.inference_mode():
-        for i in range(settle + steps):
-            obs, _, _, _ = env.step(policy(torch.from_numpy(obs)).numpy())
-            fell |= env.fell
-            if i >= settle:
-                lin_b, ang_b = env.base_velocities()
-                lin_sq += np.sum((lin_b[:, :2] - grid[:, :2]) ** 2, axis=1)
-                yaw_sq += (ang_b[:, 2] - grid[:, 2]) ** 2
-    n = steps * len(grid)
-    return {"rmse_lin": float(np.sqrt(lin_sq.sum() / n)), "rmse_yaw": float(np.sqrt(yaw_sq.sum() / n)),
-            "falls": int(fell.sum()), "commands": len(grid)}
+    grid = np.array(command_grid(ranges))
+    velocities, fell = _held_velocities(cfg, policy, grid, settle_s, duration_s, cfg.num_threads)
+    err = velocities - grid
+    return {"rmse_lin": float(np.sqrt(np.mean(np.sum(err[..., :2] ** 2, axis=-1)))),
+            "rmse_yaw": float(np.sqrt(np.mean(err[..., 2] ** 2))), "falls": int(fell.sum()), "commands": len(grid)}
 
 
 def screen_walk(cfg: TrainConfig, policy: Policy, settle_s: float = 3.0) -> dict[str, Any]:
@@ -138,24 +149,12 @@ def screen_walk(cfg: TrainConfig, policy: Policy, settle_s: float = 3.0) -> dict
     """
     from deploy.policy_eval import EvalSettings
 
-    r, d = cfg.robot, EvalSettings()
-    env = BatchEnv(r.model, r.joint_names, r.default_joint_angles, screen_task(cfg.task, 1, r.fall_tilt_deg),
-                   seed=0, nthread=1)
-    env.reset()
-    env.commands[:] = d.walk_command
-    obs = env.compute_observations()
-    settle, steps = round(settle_s / env.dt), round(d.walk_duration_s / env.dt)
-    total, fell = np.zeros(3), False
-    with torch.inference_mode():
-        for i in range(settle + steps):
-            obs, _, _, _ = env.step(policy(torch.from_numpy(obs)).numpy())
-            fell |= bool(env.fell[0])
-            if i >= settle:
-                lin_b, ang_b = env.base_velocities()
-                total += (lin_b[0, 0], lin_b[0, 1], ang_b[0, 2])
-    mean = total / steps
+    d = EvalSettings()
+    velocities, fell = _held_velocities(cfg, policy, np.array([d.walk_command]), settle_s, d.walk_duration_s,
+                                        nthread=1)
+    mean = velocities[:, 0].mean(axis=0)
     return {"command": list(d.walk_command), "duration_s": d.walk_duration_s, "mean_velocity": mean.tolist(),
-            "speed_error": float(abs(mean[0] - d.walk_command[0])), "fell": fell}
+            "speed_error": float(abs(mean[0] - d.walk_command[0])), "fell": bool(fell[0])}
 
 
 def checkpoint_number(path: Path) -> int:

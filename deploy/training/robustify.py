@@ -61,22 +61,31 @@ class SelectSection:
             raise ValueError(f"trials: expected an even number >= 2 (half of each kind), got {self.trials}")
         if self.from_checkpoint < 0:
             raise ValueError(f"from_checkpoint: expected >= 0, got {self.from_checkpoint}")
-        for key, unit in (("max_tracking_rmse", "m/s"), ("max_yaw_rmse", "rad/s"), ("max_walk_error", "m/s")):
+        for key, (unit, _, _) in _LIMITS.items():
             if getattr(self, key) < 0:
                 raise ValueError(f"{key}: expected >= 0 {unit} (0: off), got {getattr(self, key)}")
 
     def limits(self) -> list[str]:
         """The limits that are on, in words."""
-        words = {"max_tracking_rmse": "tracking within {:g} m/s", "max_yaw_rmse": "yaw within {:g} rad/s",
-                 "max_walk_error": "walking within {:g} m/s of 0.4 m/s"}
-        return [w.format(getattr(self, k)) for k, w in words.items() if getattr(self, k) > 0]
+        return [words.format(getattr(self, key)) for key, (_, words, _) in _LIMITS.items() if getattr(self, key) > 0]
 
     def meets(self, row: dict[str, Any]) -> bool:
         """A screened checkpoint's row is within every limit that is on."""
-        tracking, walk = row["tracking"], row["walk"]
-        return ((self.max_tracking_rmse <= 0 or tracking["rmse_lin"] <= self.max_tracking_rmse)
-                and (self.max_yaw_rmse <= 0 or tracking["rmse_yaw"] <= self.max_yaw_rmse)
-                and (self.max_walk_error <= 0 or (not walk["fell"] and walk["speed_error"] <= self.max_walk_error)))
+        return all(getattr(self, key) <= 0 or figure(row) <= getattr(self, key)
+                   for key, (_, _, figure) in _LIMITS.items())
+
+    def stops_at(self, row: dict[str, Any]) -> bool:
+        """`stop_when_none_fall` ends the finetune at this row: none fell, and it is within the limits."""
+        return self.stop_when_none_fall and row["falls"] == 0 and self.meets(row)
+
+
+# [select]'s limits: unit, words, and the screened row's figure (a fallen walk is outside any walk limit)
+_LIMITS: dict[str, tuple[str, str, Callable[[dict[str, Any]], float]]] = {
+    "max_tracking_rmse": ("m/s", "tracking within {:g} m/s", lambda row: row["tracking"]["rmse_lin"]),
+    "max_yaw_rmse": ("rad/s", "yaw within {:g} rad/s", lambda row: row["tracking"]["rmse_yaw"]),
+    "max_walk_error": ("m/s", "walking within {:g} m/s of 0.4 m/s",
+                       lambda row: math.inf if row["walk"]["fell"] else row["walk"]["speed_error"]),
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -303,7 +312,7 @@ class CheckpointScreen:
             self.rows += screen_checkpoints(self.cfg.train, [checkpoint], self.screen,
                                             self.cfg.policy_contract.command_ranges, self.log)
         row = self.rows[-1]
-        if self.select.stop_when_none_fall and row["falls"] == 0 and self.select.meets(row):
+        if self.select.stops_at(row):
             self.log(f"push screen: none of {self.screen.trials} trials fell in {checkpoint.name}"
                      + "".join(f", {w}" for w in self.select.limits()) + ": stop_when_none_fall")
             return True
@@ -363,7 +372,7 @@ def _screen_words(cfg: RobustifyConfig, checkpoint: Path, rows: list[dict[str, A
     table = ", ".join(f"`{r['checkpoint']}` {r['falls']} (tracking {r['tracking']['rmse_lin']:.3f} m/s, walk "
                       f"{r['walk']['mean_velocity'][0]:.3f} m/s)" for r in rows)
     last = rows[-1]
-    stopped = s.stop_when_none_fall and last["checkpoint"] == checkpoint.name and last["falls"] == 0 and s.meets(last)
+    stopped = last["checkpoint"] == checkpoint.name and s.stops_at(last)
     within = " and it within the limits" if s.limits() else ""
     return (f"\nExported `{checkpoint.name}`, the checkpoint that fell least in the batched push screen "
             f"(deploy/training/push_screen.py: {s.trials} trials of the daemon's push suite in the training physics, "
