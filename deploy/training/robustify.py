@@ -67,7 +67,11 @@ class SelectSection:
 
     def limits(self) -> list[str]:
         """The limits that are on, in words."""
-        return [words.format(getattr(self, key)) for key, (_, words, _) in _LIMITS.items() if getattr(self, key) > 0]
+        from deploy.policy_eval import EvalSettings  # the walk screen_walk runs; lazy, as there: it pulls the daemon
+
+        walk = EvalSettings().walk_command[0]
+        return [words.format(getattr(self, key), walk=walk) for key, (_, words, _) in _LIMITS.items()
+                if getattr(self, key) > 0]
 
     def meets(self, row: dict[str, Any]) -> bool:
         """A screened checkpoint's row is within every limit that is on."""
@@ -83,7 +87,7 @@ class SelectSection:
 _LIMITS: dict[str, tuple[str, str, Callable[[dict[str, Any]], float]]] = {
     "max_tracking_rmse": ("m/s", "tracking within {:g} m/s", lambda row: row["tracking"]["rmse_lin"]),
     "max_yaw_rmse": ("rad/s", "yaw within {:g} rad/s", lambda row: row["tracking"]["rmse_yaw"]),
-    "max_walk_error": ("m/s", "walking within {:g} m/s of 0.4 m/s",
+    "max_walk_error": ("m/s", "walking within {:g} m/s of {walk:g} m/s",
                        lambda row: math.inf if row["walk"]["fell"] else row["walk"]["speed_error"]),
 }
 
