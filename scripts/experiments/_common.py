@@ -29,7 +29,7 @@ ROBOTS = {
                  "attack_forward": "configs/attack/anymal_c_base_force_forward.toml",
                  "adversary_forward": "configs/adversaries/anymal_c_base_force_forward/adversary.toml",
                  "train": "configs/train/anymal_c_flat.toml", "policy": "configs/policies/anymal_c_flat/policy.toml",
-                 "push_policy": "configs/policies/anymal_c_flat_push/policy.toml",
+                 "push_policy": "configs/policies/anymal_c_flat_700_push/policy.toml",
                  "attack_forward_push": "configs/attack/anymal_c_push_base_force_forward.toml",
                  "adversary_forward_push": "configs/adversaries/anymal_c_push_base_force_forward/adversary.toml"},
     "a1": {"run": "configs/a1_sim.toml", "attack": "configs/attack/a1_base_force.toml",
