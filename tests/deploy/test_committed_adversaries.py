@@ -34,17 +34,16 @@ def test_a_committed_adversary_loads_reproduces_and_is_small(path: Path):
 
 
 # The paper-setting adversaries: against the trained policies, and against the push-finetuned defaults, which resist
-# longer (1000 campaign trials, mean time to fall ANYmal C / A1: 1.83 / 1.55 s trained, A1 3.98 s finetuned). ANYmal C's
-# default, anymal_c_flat_700_push, resists the paper's budget: its adversary, at twice that, fells it in most trials,
-# not all (docs/experiments.md), so its bar is 2 of 3 and a later mean.
-FORWARD = {"a1_base_force_forward": (3, 3.0), "anymal_c_base_force_forward": (3, 3.0),
-           "a1_push_base_force_forward": (3, 5.0), "anymal_c_push_base_force_forward": (2, 7.0)}
+# longer (1000 campaign trials, mean time to fall ANYmal C / A1: 1.83 / 1.55 s trained, A1 3.98 s finetuned; ANYmal C's
+# default, anymal_c_flat_700_push, 5.89 s, against its adversary trained at twice the paper's budget).
+FORWARD = {"a1_base_force_forward": 3.0, "anymal_c_base_force_forward": 3.0,
+           "a1_push_base_force_forward": 5.0, "anymal_c_push_base_force_forward": 7.0}
 
 
 @pytest.mark.parametrize("name", sorted(FORWARD))
 def test_the_paper_setting_adversary_fells_its_robot_walking_forward(name: str):
     """At 0.4 m/s forward (what it was trained on) it fells the policy it was trained against inside the 10 s
-    episode."""
+    episode, every trial."""
     robot = "anymal_c" if name.startswith("anymal_c") else "a1"
     adversary = ROOT / "configs" / "adversaries" / name / "adversary.toml"
     attack = ROOT / "configs" / "attack" / f"{name}.toml"
@@ -54,5 +53,4 @@ def test_the_paper_setting_adversary_fells_its_robot_walking_forward(name: str):
     cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot], policy=str((attack.parent / raw["policy"]).resolve()),
                           estimator="truth")
     r = run_campaign(cfg, str(adversary), CampaignSettings(trials=3, episode_s=8.0, seed=5, command=(0.4, 0.0, 0.0)))
-    min_falls, max_mean_s = FORWARD[name]
-    assert r["falls"] >= min_falls and r["time_to_fall_mean_s"] < max_mean_s, r
+    assert r["falls"] == 3 and r["time_to_fall_mean_s"] < FORWARD[name], r
