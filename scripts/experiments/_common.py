@@ -37,6 +37,7 @@ ROBOTS = {
            "attack_forward": "configs/attack/a1_base_force_forward.toml",
            "adversary_forward": "configs/adversaries/a1_base_force_forward/adversary.toml",
            "train": "configs/train/a1_flat.toml", "policy": "configs/policies/a1_flat/policy.toml",
+           # the A1's default until 2026-12-24: no adversary trained here fells a1_flat_700_push (docs/experiments.md)
            "push_policy": "configs/policies/a1_flat_push/policy.toml",
            "attack_forward_push": "configs/attack/a1_push_base_force_forward.toml",
            "adversary_forward_push": "configs/adversaries/a1_push_base_force_forward/adversary.toml"},

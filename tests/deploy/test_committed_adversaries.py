@@ -33,9 +33,10 @@ def test_a_committed_adversary_loads_reproduces_and_is_small(path: Path):
     assert (path.parent / "CARD.md").read_text().startswith(f"# {path.parent.name}: a learned adversary")
 
 
-# The paper-setting adversaries: against the trained policies, and against the push-finetuned defaults, which resist
-# longer (1000 campaign trials, mean time to fall ANYmal C / A1: 1.83 / 1.55 s trained, A1 3.98 s finetuned; ANYmal C's
-# default, anymal_c_flat_700_push, 5.89 s, against its adversary trained at twice the paper's budget).
+# The paper-setting adversaries: against the trained policies, and against push-finetuned ones, which resist longer
+# (1000 campaign trials, mean time to fall ANYmal C / A1: 1.83 / 1.55 s trained, 3.98 s on a1_flat_push, the A1's
+# default until 2026-12-24; ANYmal C's default, anymal_c_flat_700_push, 5.89 s, against its adversary trained at twice
+# the paper's budget).
 FORWARD = {"a1_base_force_forward": 3.0, "anymal_c_base_force_forward": 3.0,
            "a1_push_base_force_forward": 5.0, "anymal_c_push_base_force_forward": 7.0}
 
