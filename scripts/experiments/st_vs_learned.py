@@ -3,7 +3,7 @@
     python scripts/experiments/st_vs_learned.py --robot anymal_c            # the committed adversary
     python scripts/experiments/st_vs_learned.py --robot anymal_c --train    # train it again first
     python scripts/experiments/st_vs_learned.py --robot anymal_c --forward  # the paper's setting: 0.4 m/s forward
-    python scripts/experiments/st_vs_learned.py --robot anymal_c --forward --push-policy   # on the default policy
+    python scripts/experiments/st_vs_learned.py --robot anymal_c --forward --push-policy   # on a push-finetuned policy
 
 Without --forward every trial walks a random command within ±0.5 (m/s, m/s, rad/s), and the adversary is the one
 trained on such commands. With --forward every trial walks 0.4 m/s forward, the paper's didactic experiment, where
@@ -11,8 +11,9 @@ its learned adversary felled the robot in 100 % of 1000 trials and ST1–ST4 in 
 trained in that setting (configs/attack/<robot>_base_force_forward.toml).
 
 The trials run the trained policy (anymal_c_flat, a1_flat), which those adversaries were trained against. With
---push-policy (with --forward) they run the run configs' default, the push-finetuned policy (docs/training.md), against
-the adversary trained against it in the same setting (configs/attack/<robot>_push_base_force_forward.toml).
+--push-policy (with --forward) they run a push-finetuned policy (docs/training.md): ANYmal C's default, and for the A1
+a1_flat_push, its default until 2026-12-24 (no adversary trained here fells the new one), against the adversary
+trained against it in the same setting (configs/attack/<robot>_push_base_force_forward.toml).
 """
 
 from __future__ import annotations
@@ -29,8 +30,8 @@ def main() -> None:
     p.add_argument("--train", action="store_true", help="train the adversary from scratch instead of the committed one")
     p.add_argument("--forward", action="store_true", help=f"every trial walks {PAPER_COMMAND} (the paper's setting) "
                    "against the adversary trained on it")
-    p.add_argument("--push-policy", action="store_true", help="with --forward: trials on the push-finetuned default "
-                   "policy against the adversary trained against it")
+    p.add_argument("--push-policy", action="store_true", help="with --forward: trials on the push-finetuned "
+                   "policy of configs/attack/<robot>_push_base_force_forward.toml against its adversary")
     args = p.parse_args()
     if args.push_policy and not args.forward:
         p.error("--push-policy needs --forward: its adversary was trained in the paper's forward setting")

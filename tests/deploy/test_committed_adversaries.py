@@ -35,10 +35,10 @@ def test_a_committed_adversary_loads_reproduces_and_is_small(path: Path):
 
 # The paper-setting adversaries: against the trained policies, and against push-finetuned ones, which resist longer
 # (1000 campaign trials, mean time to fall ANYmal C / A1: 1.83 / 1.55 s trained, 3.98 s on a1_flat_push, the A1's
-# default until 2026-12-24; ANYmal C's default, anymal_c_flat_700_push, 5.89 s, against its adversary trained at twice
-# the paper's budget).
+# default until 2026-12-24; ANYmal C's default, anymal_c_flat_700_push, 4.78 s, against its adversary trained at three
+# times the paper's budget).
 FORWARD = {"a1_base_force_forward": 3.0, "anymal_c_base_force_forward": 3.0,
-           "a1_push_base_force_forward": 5.0, "anymal_c_push_base_force_forward": 7.0}
+           "a1_push_base_force_forward": 5.0, "anymal_c_push_base_force_forward": 6.0}
 
 
 @pytest.mark.parametrize("name", sorted(FORWARD))
