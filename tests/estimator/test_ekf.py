@@ -19,6 +19,7 @@ from deploy.stack import build_stack, make_estimator
 from estimator.ekf import FilterNoise, LegOdometryEKF
 
 A1 = Path(__file__).resolve().parents[2] / "configs" / "a1_sim.toml"
+ANYMAL_C = A1.with_name("anymal_c_sim.toml")
 
 
 @pytest.fixture(scope="module")
@@ -158,16 +159,24 @@ def test_estimator_figures_reproduce_from_a_fixed_seed(cfg):
     assert a != accuracy_run(cfg, duration_s=6.0, segment_s=3.0, seed=8)
 
 
-def test_sixty_seconds_of_mixed_commands_meet_the_accuracy_targets(cfg):
-    r = accuracy_run(cfg, duration_s=60.0, segment_s=5.0, seed=0)
+@pytest.fixture(scope="module", params=[A1, ANYMAL_C], ids=["a1", "anymal_c"])
+def run_cfg(request):
+    """Each sim run config as written: both walk on the ekf by default (docs/estimator.md)."""
+    c = load_run_config(request.param)
+    assert c.daemon.estimator == "ekf"
+    return c
+
+
+def test_sixty_seconds_of_mixed_commands_meet_the_accuracy_targets(run_cfg):
+    r = accuracy_run(run_cfg, duration_s=60.0, segment_s=5.0, seed=0)
     assert not r["fell"] and r["tripped"] == ""
     assert r["duration_s"] > 59.0 and r["distance_m"] > 20.0
     over = {k: r[k] for k, target in TARGETS.items() if not r[k] <= target}
     assert not over, f"over target: {over}"
 
 
-def test_the_default_policy_walks_on_the_estimate(cfg):
-    r = walk_run(cfg, command=(0.4, 0.0, 0.0), duration_s=60.0)
+def test_the_default_policy_walks_on_the_estimate(run_cfg):
+    r = walk_run(run_cfg, command=(0.4, 0.0, 0.0), duration_s=60.0)
     assert not r["fell"] and r["tripped"] == ""
     assert r["speed_error"] <= 0.05
 
