@@ -15,6 +15,7 @@ import shlex
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,6 @@ ROBOTS = {
                  "attack_forward": "configs/attack/anymal_c_base_force_forward.toml",
                  "adversary_forward": "configs/adversaries/anymal_c_base_force_forward/adversary.toml",
                  "train": "configs/train/anymal_c_flat.toml", "policy": "configs/policies/anymal_c_flat/policy.toml",
-                 "push_policy": "configs/policies/anymal_c_flat_700_push/policy.toml",
                  "attack_forward_push": "configs/attack/anymal_c_push_base_force_forward.toml",
                  "adversary_forward_push": "configs/adversaries/anymal_c_push_base_force_forward/adversary.toml"},
     "a1": {"run": "configs/a1_sim.toml", "attack": "configs/attack/a1_base_force.toml",
@@ -37,8 +37,6 @@ ROBOTS = {
            "attack_forward": "configs/attack/a1_base_force_forward.toml",
            "adversary_forward": "configs/adversaries/a1_base_force_forward/adversary.toml",
            "train": "configs/train/a1_flat.toml", "policy": "configs/policies/a1_flat/policy.toml",
-           # the A1's default until 2026-12-24: no adversary trained here fells a1_flat_700_push (docs/experiments.md)
-           "push_policy": "configs/policies/a1_flat_push/policy.toml",
            "attack_forward_push": "configs/attack/a1_push_base_force_forward.toml",
            "adversary_forward_push": "configs/adversaries/a1_push_base_force_forward/adversary.toml"},
 }
@@ -47,6 +45,16 @@ ROBOTS = {
 # them (each attack config's `policy`). The run configs name the push-finetuned defaults (docs/training.md), so every
 # campaign is given its robot's trained policy explicitly unless it names another.
 POLICY_OF_RUN = {r["run"]: r["policy"] for r in ROBOTS.values()}
+
+
+def attacked_policy(attack_config: str) -> str:
+    """The policy an attack config's adversary is trained against (its `policy`), relative to the repository root:
+    for the push-finetuned setting, ANYmal C's default and the A1's a1_flat_push (its default until 2026-12-24; no
+    adversary trained here fells a1_flat_700_push, docs/experiments.md)."""
+    path = ROOT / attack_config
+    with path.open("rb") as fh:
+        policy = tomllib.load(fh)["policy"]
+    return str((path.parent / policy).resolve().relative_to(ROOT))
 
 
 def parser(description: str) -> argparse.ArgumentParser:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from _common import ROBOTS, RUNS, campaign, fmt, parser, train_adversary, write
+from _common import ROBOTS, RUNS, attacked_policy, campaign, fmt, parser, train_adversary, write
 
 PAPER_COMMAND = "0.4,0,0"
 
@@ -39,7 +39,7 @@ def main() -> None:
     trials = 100 if args.quick else args.trials
     setting = ("_forward" if args.forward else "") + ("_push" if args.push_policy else "")
     name = f"st_vs_learned_{args.robot}{setting}"
-    policy = r["push_policy" if args.push_policy else "policy"]
+    policy = attacked_policy(r[f"attack{setting}"])   # the trials run the policy the adversary was trained against
     adversary = r[f"adversary{setting}"]
     if args.train or args.quick:
         adversary = str(train_adversary(r[f"attack{setting}"], name, log=log, quick=args.quick))
