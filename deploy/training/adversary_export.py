@@ -18,7 +18,15 @@ import torch
 from attacker.adversary_export import export_adversary
 from deploy.training.adversary_config import AdversaryTrainConfig
 from deploy.training.adversary_trainer import load_adversary_actor
-from deploy.training.export import checkpoint_infos, log_line, relative_to_cwd, write_evaluation
+from deploy.training.export import (
+    checkpoint_infos,
+    digest_row,
+    keep_if_same_network,
+    log_line,
+    old_card,
+    relative_to_cwd,
+    write_evaluation,
+)
 
 CARD = "CARD.md"
 
@@ -41,6 +49,7 @@ def export_trained_adversary(cfg: AdversaryTrainConfig, checkpoint: Path, out_di
     `overrides`: the command-line options that changed what the config trains (e.g. `--max-iterations 500`), for
     the card's command."""
     out_dir = Path(out_dir or cfg.export_dir)
+    old = old_card(out_dir)
     module = load_adversary_actor(cfg, checkpoint)
     a = cfg.adversary
     if a.output_range:
@@ -52,6 +61,7 @@ def export_trained_adversary(cfg: AdversaryTrainConfig, checkpoint: Path, out_di
                                 joint_names=cfg.policy_contract.joint_names if uses_joints else (),
                                 rng=np.random.default_rng(cfg.seed))
     write_card(cfg, Path(checkpoint), out_dir, overrides)
+    keep_if_same_network(out_dir / CARD, old)
     return contract
 
 
@@ -83,6 +93,7 @@ def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path, overr
         f"| commands | drawn per episode: vx {list(cfg.task.lin_vel_x)} m/s, vy {list(cfg.task.lin_vel_y)} m/s, "
         f"wz {list(cfg.task.ang_vel_z)} rad/s |",
         f"| iterations | {it + 1 if it is not None else '?'} (checkpoint `{checkpoint.name}`, sha256 {sha}…) |",
+        digest_row(out_dir / "adversary.pt"),
         f"| samples | {infos.get('samples', 0):,} policy ticks ({cfg.task.num_envs} environments) |",
         f"| wall time | {infos.get('wall_time_s', 0.0) / 60:.1f} min on {cfg.num_threads} threads |",
         f"| network | {list(cfg.actor.hidden_dims)} {cfg.actor.activation.upper()} |",

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,10 @@ from deploy.training.trainer import load_actor
 
 CARD = "CARD.md"
 EVAL_BEGIN, EVAL_END = "<!-- evaluation: written by locokit eval-policy -->", "<!-- end of evaluation -->"
+# What people write into a card (what the network is for, how it was checked) goes between these.
+NOTES_BEGIN, NOTES_END = "<!-- notes: kept on a re-export of the same network -->", "<!-- end of notes -->"
+_KEPT = re.compile(r"<!-- (?:notes|evaluation)[^>]*-->.*?<!-- end of (?:notes|evaluation) -->", re.S)
+_DIGEST = re.compile(r"^\| network weights \| sha256 ([0-9a-f]{16})", re.M)
 
 
 def task_contract_fields(cfg: TrainConfig) -> dict[str, Any]:
@@ -53,11 +58,54 @@ def checkpoint_infos(checkpoint: Path) -> dict[str, Any]:
     return torch.load(str(checkpoint), weights_only=False, map_location="cpu").get("infos") or {}
 
 
+def network_digest(torchscript: Path) -> str:
+    """sha256 of an exported network's weights (its state dict, in order), 16 hex digits.
+
+    The same network gives the same digest however often it is exported, where the TorchScript file's bytes
+    need not be the same."""
+    h = hashlib.sha256()
+    for name, tensor in torch.jit.load(str(torchscript), map_location="cpu").state_dict().items():
+        h.update(name.encode())
+        h.update(tensor.detach().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
+def digest_row(torchscript: Path) -> str:
+    return f"| network weights | sha256 {network_digest(torchscript)}… (`locokit` keeps this card's notes and " \
+           "evaluation when the same weights are exported again) |"
+
+
+def old_card(out_dir: Path) -> str:
+    """The card an export is about to replace ('' if none)."""
+    path = Path(out_dir) / CARD
+    return path.read_text() if path.is_file() else ""
+
+
+def split_kept(card: str) -> tuple[str, str]:
+    """A card's text before its first notes or evaluation block, and those blocks."""
+    first = _KEPT.search(card)
+    if first is None:
+        return card, ""
+    return card[:first.start()], "\n\n".join(m.group(0) for m in _KEPT.finditer(card))
+
+
+def keep_if_same_network(card: Path, old: str) -> None:
+    """Re-add to a newly written card the notes and evaluation of the card it replaced, if both name the same
+    weights. A new network gets neither: they described another."""
+    new = card.read_text()
+    was, now = _DIGEST.search(old), _DIGEST.search(new)
+    kept = split_kept(old)[1]
+    if kept and was and now and was.group(1) == now.group(1):
+        card.write_text(new.rstrip() + "\n\n" + kept + "\n")
+
+
 def export_checkpoint(cfg: TrainConfig, checkpoint: Path, out_dir: Path | None = None) -> dict[str, Path]:
     """Write policy.pt/.toml, policy.onnx/_onnx.toml and CARD.md into `out_dir` (the config's export_dir)."""
     out_dir = Path(out_dir or cfg.export_dir)
+    old = old_card(out_dir)
     written = export_policy(load_actor(cfg, checkpoint), out_dir, contract_fields=task_contract_fields(cfg))
     _write_card(cfg, Path(checkpoint), out_dir)
+    keep_if_same_network(out_dir / CARD, old)
     return written
 
 
@@ -93,6 +141,7 @@ def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
         f"| robot | `{cfg.robot_file.name}` ({cfg.robot.name}), push bound {cfg.robot.max_push_force_n:g} N |",
         f"| seed | {cfg.seed} |",
         f"| iterations | {it + 1 if it is not None else '?'} (checkpoint `{checkpoint.name}`, sha256 {sha}…) |",
+        digest_row(out_dir / "policy.pt"),
         f"| samples | {infos.get('samples', 0):,} policy steps ({cfg.task.num_envs} environments x "
         f"{cfg.runner.num_steps_per_env} steps per iteration) |",
         f"| wall time | {wall / 60:.1f} min of training on {cfg.num_threads} threads |",
@@ -106,7 +155,6 @@ def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
                   f"{line.get('mean_episode_length_s') or 0:.1f} s of {cfg.task.episode_length_s:g}, action std "
                   f"{line['action_std']:.2f}, {line['samples_per_s']:.0f} samples/s. Reward terms per second "
                   "(scales x dt included):", "", "| term | value |", "| --- | --- |", terms, ""]
-    # A new export is a new network: an earlier evaluation no longer describes it, so none is kept.
     (out_dir / CARD).write_text("\n".join(lines))
 
 

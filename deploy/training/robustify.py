@@ -399,7 +399,7 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path,
                   screen_rows: list[dict[str, Any]] | None = None) -> dict[str, Path]:
     """The finetuned policy as a trained one is exported (TorchScript, ONNX, contracts, card), and the card
     says it was robustified, against what and from what, and (`screen_rows`) how the checkpoint was chosen."""
-    from deploy.training.export import CARD, export_checkpoint, relative_to_cwd
+    from deploy.training.export import CARD, export_checkpoint, relative_to_cwd, split_kept
 
     # The contract names the commands the policy is deployed for: its start policy's, not a finetune's narrower
     # [task] draw; the finetuned policy is measured over those (eval-policy's tracking grid spans them).
@@ -409,7 +409,8 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path,
     written = export_checkpoint(deployed, checkpoint)
     card = cfg.train.export_dir / CARD
     config = relative_to_cwd(cfg.path)
-    lines = card.read_text().splitlines()
+    generated, kept = split_kept(card.read_text())  # kept: the notes and evaluation of a re-export of the same network
+    lines = generated.rstrip().splitlines()
     first = next(i for i, ln in enumerate(lines) if ln.startswith("Trained and exported by"))
     lines[first] = (f"Finetuned and exported by `locokit robustify --config {config}` (seed {cfg.file.seed}), on the "
                      f"task, rewards and PPO of `{relative_to_cwd(cfg.train.path)}`.")
@@ -432,5 +433,5 @@ def export_robust(cfg: RobustifyConfig, checkpoint: Path,
                  "start policy's command ranges (" + ", ".join(f"{k} {list(v)}" for k, v in start.items()) + ").\n")
     if screen_rows:
         text += _screen_words(cfg, checkpoint, screen_rows)
-    card.write_text(text)
+    card.write_text(text + (f"\n{kept}\n" if kept else ""))
     return written

@@ -20,6 +20,7 @@ from bus.errors import ConfigError
 from deploy.training.adversary_config import load_adversary_config
 from deploy.training.adversary_env import AdversaryEnv
 from deploy.training.config import load_train_config
+from deploy.training.export import NOTES_BEGIN, NOTES_END, network_digest
 
 A1_ADVERSARY = Path("configs/attack/a1_base_force.toml")
 ANYMAL_ADVERSARY = Path("configs/attack/anymal_c_base_force.toml")
@@ -126,6 +127,12 @@ def test_the_exported_adversary_reloads_and_reproduces_the_checkpoint(tiny_run, 
     assert (tmp_path / "adversary.pt").stat().st_size < 5e6
     # the card names the command that made it, with the options that changed what the config trains
     assert "--max-iterations 20` (seed" in (tmp_path / "CARD.md").read_text()
+    # notes a person added survive a re-export of the same weights (deploy/training/export.py)
+    card = tmp_path / "CARD.md"
+    card.write_text(card.read_text() + f"\n{NOTES_BEGIN}\nthe pusher of a pipeline\n{NOTES_END}\n")
+    export_trained_adversary(cfg, result.checkpoint, tmp_path)
+    assert f"sha256 {network_digest(tmp_path / 'adversary.pt')}" in card.read_text()
+    assert "the pusher of a pipeline" in card.read_text() and "--max-iterations" not in card.read_text()
     source = LearnedAdversary(cfg.robot.attack, period_s=0.02, contract=contract)   # golden pair checked
     actor = load_adversary_actor(cfg, result.checkpoint)
     obs = np.random.default_rng(2).normal(size=(32, source.contract.obs_dim)).astype(np.float32)

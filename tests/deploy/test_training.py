@@ -14,7 +14,7 @@ import torch
 from bus.errors import ConfigError
 from deploy.policy import load_policy
 from deploy.training.config import load_train_config
-from deploy.training.export import export_checkpoint
+from deploy.training.export import NOTES_BEGIN, NOTES_END, export_checkpoint, network_digest, write_evaluation
 from deploy.training.trainer import load_actor, make_env, train
 
 A1_TRAIN = Path("configs/train/a1_flat.toml")
@@ -130,6 +130,23 @@ def test_exported_files_reproduce_the_trained_network(trained: Path) -> None:
         assert np.max(np.abs(got - expected)) < 1e-5, fmt
     card = (cfg.export_dir / "CARD.md").read_text()
     assert "seed 1" in card and "15 (checkpoint `model_14.pt`" in card and "tracking_lin_vel" in card
+    assert f"| network weights | sha256 {network_digest(written['torchscript'].with_suffix('.pt'))}" in card
+
+
+def test_a_re_export_keeps_the_cards_notes_and_evaluation_only_for_the_same_weights(trained: Path,
+                                                                                     tmp_path: Path) -> None:
+    cfg = dataclasses.replace(smoke_config(trained), export_dir=tmp_path)
+    export_checkpoint(cfg, trained / "model_14.pt")
+    card = tmp_path / "CARD.md"
+    notes = f"{NOTES_BEGIN}\nStage 1 of a pipeline; checked by hand.\n{NOTES_END}"
+    card.write_text(card.read_text() + "\n" + notes + "\n")
+    write_evaluation(card, "## Evaluation\n\nwalks 0.39 m/s")
+    export_checkpoint(cfg, trained / "model_14.pt")   # the same network again
+    again = card.read_text()
+    assert again.count(NOTES_BEGIN) == 1 and "checked by hand" in again and again.count("walks 0.39 m/s") == 1
+    export_checkpoint(cfg, trained / "model_10.pt")   # another network: its card says nothing of the old one
+    other = card.read_text()
+    assert "11 (checkpoint `model_10.pt`" in other and "checked by hand" not in other and "walks" not in other
 
 
 def test_ctrl_c_keeps_a_checkpoint_of_the_last_finished_iteration(tmp_path: Path) -> None:
