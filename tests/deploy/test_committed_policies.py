@@ -15,11 +15,23 @@ from deploy.config import load_run_config
 from deploy.export import default_golden_obs
 from deploy.policy import load_policy
 from deploy.policy_eval import command_trial
+from deploy.training.export import network_digest
 
 RUNS = {"a1": Path("configs/a1_sim.toml"), "anymal_c": Path("configs/anymal_c_sim.toml")}
 
 
 FOLDERS = sorted(p for p in Path("configs/policies").iterdir() if p.is_dir())
+
+
+CARDS = sorted(Path("configs").glob("*/*/CARD.md"))
+
+
+@pytest.mark.parametrize("card", CARDS, ids=lambda p: p.parent.name)
+def test_each_committed_card_names_the_weights_beside_it(card: Path) -> None:
+    """A card's notes and evaluation describe the network whose digest it gives (and a re-export keeps them
+    only for that network): a network replaced without its card fails here."""
+    net = card.parent / ("adversary.pt" if card.parent.parent.name == "adversaries" else "policy.pt")
+    assert f"| network weights | sha256 {network_digest(net)}" in card.read_text()
 
 
 @pytest.mark.parametrize("robot", RUNS)
