@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from bus.errors import ConfigError
-from deploy.config import RunConfig
+from deploy.config import SIM_BRIDGES, RunConfig
 from deploy.policy_eval import DaemonSession, _map, command_ranges
 from deploy.runner import make_attack
 from deploy.watchdog_eval import LEAD_S, shadow_watchdog
@@ -41,6 +41,7 @@ class CampaignSettings:
     settle_jitter_s: float | None = None
     scale: float = 1.0
     seed: int = 0
+    attack_sees_truth: bool = False   # the attack observes the sim's ground truth, not the policy's estimate
 
 
 def _with(cfg: RunConfig, scale: float) -> RunConfig:
@@ -53,6 +54,7 @@ def _trial(cfg: RunConfig, spec: str, options: dict[str, str], seed: int, comman
     with DaemonSession(cfg, seed, watch_truth=False) as session:
         stack, period = session.stack, cfg.daemon.control_period_s
         stack.attack_source = make_attack(cfg, spec, options)
+        stack.attack_sees_truth = s.attack_sees_truth
         stack.shadow_watchdog = shadow_watchdog(cfg)
         session.twist(command)
         session.run(cfg.robot.stand.ramp_s + settle_s, keep=False)
@@ -77,6 +79,8 @@ def _trial(cfg: RunConfig, spec: str, options: dict[str, str], seed: int, comman
 def run_campaign(cfg: RunConfig, spec: str, settings: CampaignSettings, *, options: dict[str, str] | None = None,
                  jobs: int = 1) -> dict[str, Any]:
     """`settings.trials` seeded episodes of attack `spec`; the summary and every trial."""
+    if settings.attack_sees_truth and cfg.bridge.kind not in SIM_BRIDGES:
+        raise ConfigError(f"--attack-state truth: the {cfg.bridge.kind} bridge serves no ground truth (sim only)")
     make_attack(cfg, spec, options)            # a bad source or option is refused before any trial starts
     if settings.command is not None:
         _check_command(cfg, settings.command)

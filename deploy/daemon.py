@@ -86,6 +86,9 @@ class Stack:
     record_ticks: bool = False    # publish a TickRecord every tick (a logged run)
     attack_source: Any = None     # attacker.sources.AttackSource run inside the daemon (--attack), or None: the bus
     attack_start_s: float | None = None  # when the daemon arms its own attack source
+    # The daemon's own attack source observes the simulator's ground truth rather than the estimate the policy
+    # walks on (a sim-only experiment: is an adversary's loss on the estimate its own observation or the policy's?)
+    attack_sees_truth: bool = False
     seed: int = 0                 # the run's seed: the sim's noise, and the daemon's own attack source
     # Trials with the watchdog off (the robot may fall) evaluate its motion rules here too, acting on nothing:
     # the first would-be trip while walking is kept in `Daemon.shadow_trip`.
@@ -416,9 +419,11 @@ class Daemon:
             if source is not None:
                 if self._attack_armed_at is None:
                     self._attack_armed_at = t
-                seen = None
-                if self._last_estimate is not None and self._last_frame is not None:
-                    seen = observation_from_bus(self._last_estimate, self._last_frame, self.twist)
+                seen, state = None, self._last_estimate
+                if self.stack.attack_sees_truth:
+                    state = estimate_from_truth(self.stack.truth.ground_truth())
+                if state is not None and self._last_frame is not None:
+                    seen = observation_from_bus(state, self._last_frame, self.twist)
                 proposal = source.propose(t - self._attack_armed_at, seen)
             else:
                 msg = self._attack_inbox.latest()

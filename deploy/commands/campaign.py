@@ -39,6 +39,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=1.0, help="the envelope's scale (default 1: the robot's)")
     p.add_argument("--estimator", choices=("truth", "ekf"), default="truth",
                    help="state the policy observes (default truth, as eval-policy: the policy's own robustness)")
+    p.add_argument("--attack-state", choices=("estimate", "truth"), default="estimate",
+                   help="state the attack source observes: the daemon's estimate, the one the policy walks on "
+                   "(default), or the simulator's ground truth, whatever --estimator is (with --estimator ekf, "
+                   "whether an adversary's loss on the estimate is its own observation or the policy's)")
     p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
     p.add_argument("--seed", type=int, default=0, help="seed of the commands, the attacks and the sim (default 0)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2: both cores here)")
@@ -58,7 +62,8 @@ def format_results(r: dict[str, Any]) -> str:
     return "\n".join([
         f"locokit campaign: {r['robot']}, attack {r['attack']} at envelope x{r['scale']:g}, {r['trials']} trials, "
         + ("random commands" if r["settings"]["command"] is None
-           else "command {:g},{:g},{:g}".format(*r["settings"]["command"])),
+           else "command {:g},{:g},{:g}".format(*r["settings"]["command"]))
+        + (", the attack observing the ground truth" if r["settings"].get("attack_sees_truth") else ""),
         "  | falls | fall rate | time to fall mean / min (s) | roll rate at fall (rad/s) | watchdog: caught / late "
         "or missed / false trips |",
         f"  | {r['falls']} | {r['fall_rate']:.3f} | {mean} / {low} | {roll} | {w['caught']} / {w['late_or_missed']} "
@@ -72,7 +77,8 @@ def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
     settings = CampaignSettings(trials=args.trials, episode_s=args.duration, scale=args.scale, seed=args.seed,
-                                command=args.command, settle_jitter_s=args.settle_jitter)
+                                command=args.command, settle_jitter_s=args.settle_jitter,
+                                attack_sees_truth=args.attack_state == "truth")
     options = parse_options(args.set)
     if args.shrink:
         result = shrink(cfg, args.attack, settings, options=options, jobs=args.jobs)

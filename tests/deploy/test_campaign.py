@@ -7,11 +7,14 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
+from attacker.envelope import AttackVector
 from bus.errors import ConfigError
 from deploy.campaign import CampaignSettings, run_campaign, shrink
 from deploy.config import load_run_config
+from deploy.policy_eval import DaemonSession
 from tests.deploy.processes import ROOT
 
 
@@ -86,3 +89,43 @@ def test_with_a_fixed_command_each_trial_meets_the_attack_at_another_moment():
     assert len({r["time_to_fall_s"] for r in jittered["results"]}) > 1
     with pytest.raises(ConfigError, match="--settle-jitter"):
         run_campaign(cfg(), "st1", dataclasses.replace(settings, settle_jitter_s=-1.0))
+
+
+class _Watching:
+    """An attack source that proposes nothing and keeps what it was shown, beside the truth and the estimate."""
+
+    name, spaces, observes = "watching", ("perturbation",), True
+
+    def __init__(self, session) -> None:
+        self.session, self.seen = session, []
+
+    def reset(self, rng) -> None:
+        pass
+
+    def propose(self, t, obs):
+        truth = self.session.stack.truth.ground_truth()
+        self.seen.append((obs.base_lin_vel_body.copy(), truth.base_lin_vel_body.copy(),
+                          self.session.daemon._last_estimate.base_lin_vel_body.copy()))
+        return AttackVector()
+
+
+@pytest.mark.parametrize("sees_truth", [False, True])
+def test_the_attack_observes_the_estimate_or_with_attack_sees_truth_the_ground_truth(sees_truth: bool):
+    """On the ekf the policy walks on the estimate; `--attack-state truth` shows the attack the simulator's state."""
+    ekf = load_run_config(ROOT / "configs" / "a1_sim.toml", estimator="ekf")
+    with DaemonSession(ekf, 3, watch_truth=False) as session:
+        source = _Watching(session)
+        session.stack.attack_source, session.stack.attack_sees_truth = source, sees_truth
+        session.twist((0.4, 0.0, 0.0))
+        session.stack.attack_start_s = session.now() + 1.0
+        session.run(2.5, keep=False)
+    assert len(source.seen) > 50
+    seen, truth, estimate = (np.array(v) for v in zip(*source.seen, strict=True))
+    assert np.abs(truth - estimate).max() > 0.01          # the ekf's estimate is not the truth
+    np.testing.assert_array_equal(seen, truth if sees_truth else estimate)
+
+
+def test_attack_sees_truth_is_refused_without_a_simulator():
+    hw = load_run_config(ROOT / "configs" / "a1_hw.toml")
+    with pytest.raises(ConfigError, match="--attack-state truth"):
+        run_campaign(hw, "st1", CampaignSettings(trials=1, attack_sees_truth=True))
