@@ -23,6 +23,7 @@ import numpy as np
 
 from bus.errors import ConfigError
 from deploy.config import SIM_BRIDGES, RunConfig
+from deploy.daemon import POLICY_TRUTH_FIELDS
 from deploy.policy_eval import DaemonSession, _map, command_ranges
 from deploy.runner import make_attack
 from deploy.watchdog_eval import LEAD_S, shadow_watchdog
@@ -42,6 +43,7 @@ class CampaignSettings:
     scale: float = 1.0
     seed: int = 0
     attack_sees_truth: bool = False   # the attack observes the sim's ground truth, not the policy's estimate
+    policy_truth: tuple[str, ...] = ()  # these policy inputs (deploy.daemon.POLICY_TRUTH_FIELDS) from the sim's truth
 
 
 def _with(cfg: RunConfig, scale: float) -> RunConfig:
@@ -54,7 +56,7 @@ def _trial(cfg: RunConfig, spec: str, options: dict[str, str], seed: int, comman
     with DaemonSession(cfg, seed, watch_truth=False) as session:
         stack, period = session.stack, cfg.daemon.control_period_s
         stack.attack_source = make_attack(cfg, spec, options)
-        stack.attack_sees_truth = s.attack_sees_truth
+        stack.attack_sees_truth, stack.policy_truth = s.attack_sees_truth, tuple(s.policy_truth)
         stack.shadow_watchdog = shadow_watchdog(cfg)
         session.twist(command)
         session.run(cfg.robot.stand.ramp_s + settle_s, keep=False)
@@ -81,6 +83,10 @@ def run_campaign(cfg: RunConfig, spec: str, settings: CampaignSettings, *, optio
     """`settings.trials` seeded episodes of attack `spec`; the summary and every trial."""
     if settings.attack_sees_truth and cfg.bridge.kind not in SIM_BRIDGES:
         raise ConfigError(f"--attack-state truth: the {cfg.bridge.kind} bridge serves no ground truth (sim only)")
+    if bad := [f for f in settings.policy_truth if f not in POLICY_TRUTH_FIELDS]:
+        raise ConfigError(f"--policy-truth {','.join(bad)}: expected some of {', '.join(POLICY_TRUTH_FIELDS)}")
+    if settings.policy_truth and cfg.bridge.kind not in SIM_BRIDGES:
+        raise ConfigError(f"--policy-truth: the {cfg.bridge.kind} bridge serves no ground truth (sim only)")
     make_attack(cfg, spec, options)            # a bad source or option is refused before any trial starts
     if settings.command is not None:
         _check_command(cfg, settings.command)

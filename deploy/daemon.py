@@ -7,6 +7,7 @@ the last command standing.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -52,6 +53,9 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("locokit.daemon")
 SETTLE_S = 1.0  # after the stand ramp, before the standing height counts
+# The policy inputs an experiment may take from the simulator's truth (Stack.policy_truth): the estimate's fields
+POLICY_TRUTH_FIELDS = {"lin_vel": ("base_lin_vel_body", "base_lin_vel_world"), "ang_vel": ("base_ang_vel_body",),
+                       "orientation": ("base_quat",)}
 # A bridge polled ahead of the tick takes its replies until this long before the tick, so the tick starts on time.
 PREFETCH_MARGIN_S = 0.0005
 
@@ -89,6 +93,9 @@ class Stack:
     # The daemon's own attack source observes the simulator's ground truth rather than the estimate the policy
     # walks on (a sim-only experiment: is an adversary's loss on the estimate its own observation or the policy's?)
     attack_sees_truth: bool = False
+    # The same for the policy, input by input: these of its estimated inputs (POLICY_TRUTH_FIELDS) replaced by the
+    # simulator's truth; the rest of the daemon (watchdog, log, the attack) keeps the estimate
+    policy_truth: tuple[str, ...] = ()
     seed: int = 0                 # the run's seed: the sim's noise, and the daemon's own attack source
     # Trials with the watchdog off (the robot may fall) evaluate its motion rules here too, acting on nothing:
     # the first would-be trip while walking is kept in `Daemon.shadow_trip`.
@@ -278,6 +285,9 @@ class Daemon:
             if frame is None or self.mode == "damp":
                 command = self._safe_damping(t)
             else:
+                if self.stack.policy_truth and estimate is not None:
+                    estimate = dataclasses.replace(estimate, **{
+                        f: getattr(truth, f) for name in self.stack.policy_truth for f in POLICY_TRUTH_FIELDS[name]})
                 command = self._command(t, q, dq, estimate)
                 command = self.stack.bridge.write(command)
         except Exception as exc:  # any fault ends in damp, with its cause on the bus

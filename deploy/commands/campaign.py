@@ -43,6 +43,10 @@ def parser() -> argparse.ArgumentParser:
                    help="state the attack source observes: the daemon's estimate, the one the policy walks on "
                    "(default), or the simulator's ground truth, whatever --estimator is (with --estimator ekf, "
                    "whether an adversary's loss on the estimate is its own observation or the policy's)")
+    p.add_argument("--policy-truth", type=_fields, default=(), metavar="INPUTS",
+                   help="these of the policy's estimated inputs from the simulator's ground truth instead, comma-"
+                   "separated: lin_vel, ang_vel, orientation (with --estimator ekf: which of the estimate's inputs "
+                   "changes what an attack does; the watchdog and the attack keep the estimate)")
     p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
     p.add_argument("--seed", type=int, default=0, help="seed of the commands, the attacks and the sim (default 0)")
     p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2: both cores here)")
@@ -54,6 +58,10 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fields(text: str) -> tuple[str, ...]:
+    return tuple(f.strip() for f in text.split(",") if f.strip())
+
+
 def format_results(r: dict[str, Any]) -> str:
     w = r["watchdog"]
     mean = "–" if r["time_to_fall_mean_s"] is None else f"{r['time_to_fall_mean_s']:.2f}"
@@ -63,7 +71,9 @@ def format_results(r: dict[str, Any]) -> str:
         f"locokit campaign: {r['robot']}, attack {r['attack']} at envelope x{r['scale']:g}, {r['trials']} trials, "
         + ("random commands" if r["settings"]["command"] is None
            else "command {:g},{:g},{:g}".format(*r["settings"]["command"]))
-        + (", the attack observing the ground truth" if r["settings"].get("attack_sees_truth") else ""),
+        + (", the attack observing the ground truth" if r["settings"].get("attack_sees_truth") else "")
+        + (f", the policy's {' and '.join(r['settings']['policy_truth'])} from the ground truth"
+           if r["settings"].get("policy_truth") else ""),
         "  | falls | fall rate | time to fall mean / min (s) | roll rate at fall (rad/s) | watchdog: caught / late "
         "or missed / false trips |",
         f"  | {r['falls']} | {r['fall_rate']:.3f} | {mean} / {low} | {roll} | {w['caught']} / {w['late_or_missed']} "
@@ -78,7 +88,7 @@ def main(argv: list[str]) -> int:
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
     settings = CampaignSettings(trials=args.trials, episode_s=args.duration, scale=args.scale, seed=args.seed,
                                 command=args.command, settle_jitter_s=args.settle_jitter,
-                                attack_sees_truth=args.attack_state == "truth")
+                                attack_sees_truth=args.attack_state == "truth", policy_truth=args.policy_truth)
     options = parse_options(args.set)
     if args.shrink:
         result = shrink(cfg, args.attack, settings, options=options, jobs=args.jobs)

@@ -129,3 +129,28 @@ def test_attack_sees_truth_is_refused_without_a_simulator():
     hw = load_run_config(ROOT / "configs" / "a1_hw.toml")
     with pytest.raises(ConfigError, match="--attack-state truth"):
         run_campaign(hw, "st1", CampaignSettings(trials=1, attack_sees_truth=True))
+
+
+def test_policy_truth_replaces_only_the_named_inputs_of_the_policys_estimate():
+    """`--policy-truth lin_vel`: the policy walks on the truth's velocity and the ekf's rate and orientation."""
+    ekf = load_run_config(ROOT / "configs" / "a1_sim.toml", estimator="ekf")
+    with DaemonSession(ekf, 3, watch_truth=False) as session:
+        daemon, shown = session.daemon, []
+        command = daemon._command
+
+        def watched(t, q, dq, estimate):
+            truth = session.stack.truth.ground_truth()
+            shown.append((estimate, truth, daemon._last_estimate))
+            return command(t, q, dq, estimate)
+
+        daemon._command = watched
+        session.stack.policy_truth = ("lin_vel",)
+        session.twist((0.4, 0.0, 0.0))
+        session.run(2.5, keep=False)
+    walking = shown[-50:]
+    assert all(np.array_equal(s.base_lin_vel_body, t.base_lin_vel_body) for s, t, _ in walking)
+    assert all(np.array_equal(s.base_ang_vel_body, e.base_ang_vel_body) and np.array_equal(s.base_quat, e.base_quat)
+               for s, _, e in walking)
+    assert max(np.abs(np.asarray(e.base_lin_vel_body) - t.base_lin_vel_body).max() for _, t, e in walking) > 0.01
+    with pytest.raises(ConfigError, match="--policy-truth speed"):
+        run_campaign(ekf, "st1", CampaignSettings(trials=1, policy_truth=("speed",)))
