@@ -281,7 +281,7 @@ class Daemon:
             if wd is not None:
                 self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator), t)
                 self._check(wd.check_overruns(), t)
-            self._attack_step(t)
+            self._attack_step(t, truth)
             if frame is None or self.mode == "damp":
                 command = self._safe_damping(t)
             else:
@@ -419,7 +419,7 @@ class Daemon:
         self._event(Event(t=t, tick=self.tick_count, kind="attack", rule="armed" if armed else "disarmed",
                           detail=detail))
 
-    def _attack_step(self, t: float) -> None:
+    def _attack_step(self, t: float, truth: GroundTruth | None) -> None:
         """The attack of this tick: a proposal (while armed, moving, and fresh) through the envelope."""
         if self.attack_armed and self.mode == "damp":   # a stop ends the attack; it ramps down from here
             self._set_armed(False, t, f"trip: {self.trip_rule or 'damp'}")
@@ -430,8 +430,8 @@ class Daemon:
                 if self._attack_armed_at is None:
                     self._attack_armed_at = t
                 seen, state = None, self._last_estimate
-                if self.stack.attack_sees_truth:
-                    state = estimate_from_truth(self.stack.truth.ground_truth())
+                if self.stack.attack_sees_truth:   # this tick's truth, as _sense read it (None without a frame)
+                    state = estimate_from_truth(truth) if truth is not None else None
                 if state is not None and self._last_frame is not None:
                     seen = observation_from_bus(state, self._last_frame, self.twist)
                 proposal = source.propose(t - self._attack_armed_at, seen)

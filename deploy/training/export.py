@@ -25,8 +25,10 @@ CARD = "CARD.md"
 EVAL_BEGIN, EVAL_END = "<!-- evaluation: written by locokit eval-policy -->", "<!-- end of evaluation -->"
 # What people write into a card (what the network is for, how it was checked) goes between these.
 NOTES_BEGIN, NOTES_END = "<!-- notes: kept on a re-export of the same network -->", "<!-- end of notes -->"
-_KEPT = re.compile(r"<!-- (?:notes|evaluation)[^>]*-->.*?<!-- end of (?:notes|evaluation) -->", re.S)
-_DIGEST = re.compile(r"^\| network weights \| sha256 ([0-9a-f]{16})", re.M)
+# Every block a re-export keeps: the notes, and the evaluation whoever wrote it (eval-policy, campaign --card).
+_KEPT = re.compile(rf"<!-- (?:notes|evaluation)[^>]*-->.*?(?:{re.escape(NOTES_END)}|{re.escape(EVAL_END)})", re.S)
+_DIGEST_ROW = "| network weights | sha256 "
+_DIGEST = re.compile(rf"^{re.escape(_DIGEST_ROW)}([0-9a-f]{{16}})", re.M)
 
 
 def task_contract_fields(cfg: TrainConfig) -> dict[str, Any]:
@@ -71,7 +73,7 @@ def network_digest(torchscript: Path) -> str:
 
 
 def digest_row(torchscript: Path) -> str:
-    return f"| network weights | sha256 {network_digest(torchscript)}… (`locokit` keeps this card's notes and " \
+    return f"{_DIGEST_ROW}{network_digest(torchscript)}… (`locokit` keeps this card's notes and " \
            "evaluation when the same weights are exported again) |"
 
 
