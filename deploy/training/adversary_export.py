@@ -27,6 +27,7 @@ from deploy.training.export import (
     relative_to_cwd,
     write_evaluation,
 )
+from deploy.training.versions import versions_row
 
 CARD = "CARD.md"
 
@@ -94,6 +95,7 @@ def write_card(cfg: AdversaryTrainConfig, checkpoint: Path, out_dir: Path, overr
         f"wz {list(cfg.task.ang_vel_z)} rad/s |",
         f"| iterations | {it + 1 if it is not None else '?'} (checkpoint `{checkpoint.name}`, sha256 {sha}…) |",
         digest_row(out_dir / "adversary.pt"),
+        versions_row(infos),
         f"| samples | {infos.get('samples', 0):,} policy ticks ({cfg.task.num_envs} environments) |",
         f"| wall time | {infos.get('wall_time_s', 0.0) / 60:.1f} min on {cfg.num_threads} threads |",
         f"| network | {list(cfg.actor.hidden_dims)} {cfg.actor.activation.upper()} |",

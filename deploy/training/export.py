@@ -20,6 +20,7 @@ import torch
 from deploy.export import export_policy, legged_gym_fields
 from deploy.training.config import TrainConfig
 from deploy.training.trainer import load_actor
+from deploy.training.versions import versions_row
 
 CARD = "CARD.md"
 EVAL_BEGIN, EVAL_END = "<!-- evaluation: written by locokit eval-policy -->", "<!-- end of evaluation -->"
@@ -144,6 +145,7 @@ def _write_card(cfg: TrainConfig, checkpoint: Path, out_dir: Path) -> None:
         f"| seed | {cfg.seed} |",
         f"| iterations | {it + 1 if it is not None else '?'} (checkpoint `{checkpoint.name}`, sha256 {sha}…) |",
         digest_row(out_dir / "policy.pt"),
+        versions_row(infos),
         f"| samples | {infos.get('samples', 0):,} policy steps ({cfg.task.num_envs} environments x "
         f"{cfg.runner.num_steps_per_env} steps per iteration) |",
         f"| wall time | {wall / 60:.1f} min of training on {cfg.num_threads} threads |",

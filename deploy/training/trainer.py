@@ -35,6 +35,7 @@ from bus.errors import ConfigError
 from deploy.training.config import TrainConfig
 from deploy.training.symmetry import JointMirror
 from deploy.training.vec_env import RslVecEnv
+from deploy.training.versions import library_versions, resumed_versions
 from sim_bridge.batch_env import BatchEnv
 
 
@@ -138,9 +139,9 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
     run_dir = cfg.run_dir
     log_path = run_dir / "progress.jsonl"
 
-    start_it, samples0, wall0 = 0, 0, 0.0
+    start_it, samples0, wall0, versions = 0, 0, 0.0, library_versions()
     if resume is not None:
-        start_it, samples0, wall0 = resume_run(runner, env, resume, cfg.name)
+        start_it, samples0, wall0, versions = resume_run(runner, env, resume, cfg.name)
     elif cfg.runner.init_at_random_ep_len:
         env.env.episode_length[:] = env.env.rng.integers(0, env.max_episode_length, env.num_envs)
     total_it = cfg.runner.max_iterations
@@ -161,7 +162,8 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         path = run_dir / f"model_{it}.pt"
         runner.current_learning_iteration = it
         runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
-                                      "config_name": cfg.name, "rng": rng_state(env), **(infos or {})})
+                                      "config_name": cfg.name, "rng": rng_state(env), "versions": versions,
+                                      **(infos or {})})
         return path
 
     try:
@@ -211,9 +213,10 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
                        samples=samples, wall_time_s=wall, last=line)
 
 
-def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str) -> tuple[int, int, float]:
+def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str) -> tuple[int, int, float, dict[str, str]]:
     """`--resume`: the checkpoint's networks, optimiser and generators into `runner` and `env` (whose `.env` is
-    the batch environment); returns the first iteration to run, and the samples and wall time so far."""
+    the batch environment); returns the first iteration to run, the samples and wall time so far, and the library
+    versions to save (`resumed_versions`)."""
     if not Path(resume).is_file():
         raise ConfigError(f"--resume: no such checkpoint {resume}")
     infos = runner.load(str(resume)) or {}
@@ -221,7 +224,8 @@ def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str) -> tup
         raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {name!r}")
     _restore_rng(env, infos.get("rng"))
     start_it = int(infos.get("iteration", runner.current_learning_iteration)) + 1
-    return start_it, int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0))
+    return (start_it, int(infos.get("samples", 0)), float(infos.get("wall_time_s", 0.0)),
+            resumed_versions(infos.get("versions")))
 
 
 def prepare_run_dir(run_dir: Path, description: str, resolved: dict[str, Any], *, resumed: bool, start_it: int,

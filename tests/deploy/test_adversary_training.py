@@ -7,6 +7,7 @@ import copy
 import dataclasses
 import json
 import warnings
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -127,6 +128,7 @@ def test_the_exported_adversary_reloads_and_reproduces_the_checkpoint(tiny_run, 
     assert (tmp_path / "adversary.pt").stat().st_size < 5e6
     # the card names the command that made it, with the options that changed what the config trains
     assert "--max-iterations 20` (seed" in (tmp_path / "CARD.md").read_text()
+    assert f"| made with | mujoco {version('mujoco')}, torch {version('torch')}," in (tmp_path / "CARD.md").read_text()
     # notes a person added survive a re-export of the same weights (deploy/training/export.py)
     card = tmp_path / "CARD.md"
     card.write_text(card.read_text() + f"\n{NOTES_BEGIN}\nthe pusher of a pipeline\n{NOTES_END}\n")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
+from importlib.metadata import version
 from pathlib import Path
 
 import numpy as np
@@ -14,8 +15,16 @@ import torch
 from bus.errors import ConfigError
 from deploy.policy import load_policy
 from deploy.training.config import load_train_config
-from deploy.training.export import NOTES_BEGIN, NOTES_END, export_checkpoint, network_digest, write_evaluation
+from deploy.training.export import (
+    NOTES_BEGIN,
+    NOTES_END,
+    checkpoint_infos,
+    export_checkpoint,
+    network_digest,
+    write_evaluation,
+)
 from deploy.training.trainer import load_actor, make_env, train
+from deploy.training.versions import library_versions
 
 A1_TRAIN = Path("configs/train/a1_flat.toml")
 ANYMAL_TRAIN = Path("configs/train/anymal_c_flat.toml")
@@ -106,6 +115,26 @@ def test_resume_continues_the_run_from_the_checkpoint(trained: Path, tmp_path: P
     assert result.iterations == 13 and result.checkpoint == run / "model_12.pt"
     after = load_actor(cfg, result.checkpoint).state_dict()
     assert any(not torch.equal(before[k], after[k]) for k in before)  # it trained on from there
+    assert checkpoint_infos(result.checkpoint)["versions"] == library_versions()
+
+
+def test_a_checkpoint_and_its_card_name_the_versions_that_trained_it_across_a_resume(trained: Path,
+                                                                                      tmp_path: Path) -> None:
+    old = torch.load(str(trained / "model_10.pt"), weights_only=False)
+    old["infos"]["versions"] = library_versions() | {"mujoco": "4.0.1"}
+    torch.save(old, tmp_path / "model_10.pt")
+    cfg = dataclasses.replace(smoke_config(tmp_path / "run", iterations=12), export_dir=tmp_path / "export")
+    result = train(cfg, resume=tmp_path / "model_10.pt", progress=False, echo=lambda s: None)
+    made = checkpoint_infos(result.checkpoint)["versions"]
+    assert made["mujoco"] == f"4.0.1, then {version('mujoco')}" and made["torch"] == version("torch")
+    export_checkpoint(cfg, result.checkpoint)
+    assert f"| made with | mujoco 4.0.1, then {version('mujoco')}, torch {version('torch')}," in (
+        cfg.export_dir / "CARD.md").read_text()
+    del old["infos"]["versions"]   # a checkpoint from before they were recorded
+    torch.save(old, tmp_path / "model_10.pt")
+    export_checkpoint(cfg, tmp_path / "model_10.pt")
+    assert "| made with | not recorded in the checkpoint (locokit pinned mujoco 4.0.1," in (
+        cfg.export_dir / "CARD.md").read_text()
 
 
 def test_resume_past_the_end_is_refused(trained: Path, tmp_path: Path) -> None:
@@ -131,6 +160,7 @@ def test_exported_files_reproduce_the_trained_network(trained: Path) -> None:
     card = (cfg.export_dir / "CARD.md").read_text()
     assert "seed 1" in card and "15 (checkpoint `model_14.pt`" in card and "tracking_lin_vel" in card
     assert f"| network weights | sha256 {network_digest(written['torchscript'].with_suffix('.pt'))}" in card
+    assert f"| made with | mujoco {version('mujoco')}, torch {version('torch')}, " in card
 
 
 def test_a_re_export_keeps_the_cards_notes_and_evaluation_only_for_the_same_weights(trained: Path,
