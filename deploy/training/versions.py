@@ -1,6 +1,6 @@
 """The library versions a training run's weights depend on: saved in each checkpoint, printed on each card.
 
-Training is chaotic in the physics' rounding. MuJoCo 4.0.1 and 4.2.0 step the same model to within 1e-8 over
+Training is chaotic in the physics' rounding. MuJoCo 4.0.1 and 4.2.0 step the same model to within 5e-8 over
 200 policy steps, yet a run of millions of steps on each trains other weights. So a card's weights are made
 again to the bit only with the versions it names.
 """
