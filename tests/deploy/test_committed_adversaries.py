@@ -3,7 +3,6 @@ policy it was trained against; the paper-setting ones fell their robot in the da
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import pytest
@@ -12,6 +11,7 @@ from attacker.adversary import LearnedAdversary
 from attacker.adversary_contract import load_adversary_contract
 from deploy.campaign import CampaignSettings, run_campaign
 from deploy.config import load_run_config
+from deploy.training.adversary_config import load_adversary_config
 from tests.deploy.processes import ROOT
 
 ADVERSARIES = sorted((ROOT / "configs" / "adversaries").glob("*/adversary.toml"))
@@ -48,10 +48,10 @@ def test_the_paper_setting_adversary_fells_its_robot_walking_forward(name: str):
     robot = "anymal_c" if name.startswith("anymal_c") else "a1"
     adversary = ROOT / "configs" / "adversaries" / name / "adversary.toml"
     attack = ROOT / "configs" / "attack" / f"{name}.toml"
-    raw = tomllib.loads(attack.read_text())
-    trained = raw["task"]
-    assert trained["lin_vel_x"] == [0.4, 0.4] and trained["lin_vel_y"] == trained["ang_vel_z"] == [0.0, 0.0]
-    cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot], policy=str((attack.parent / raw["policy"]).resolve()),
+    trained = load_adversary_config(attack)   # the loader train-adversary uses: its task and attacked policy
+    t = trained.task
+    assert t.lin_vel_x == (0.4, 0.4) and t.lin_vel_y == t.ang_vel_z == (0.0, 0.0)
+    cfg = load_run_config(ROOT / "configs" / RUN_CONFIG[robot], policy=str(trained.policy_contract.path),
                           estimator="truth")
     r = run_campaign(cfg, str(adversary), CampaignSettings(trials=3, episode_s=8.0, seed=5, command=(0.4, 0.0, 0.0)))
     assert r["falls"] == 3 and r["time_to_fall_mean_s"] < FORWARD[name], r
