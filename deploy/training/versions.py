@@ -25,11 +25,9 @@ def resumed_versions(before: Mapping[str, str] | None) -> dict[str, str]:
     """This run's versions, for a run resumed from a checkpoint made with `before` (None: not recorded).
 
     A library that changed across the resume reads "old, then new": neither alone made the weights."""
-    now = library_versions()
-    if not before:
-        return {k: f"unrecorded, then {v}" for k, v in now.items()}
+    before = before or {}
     out = {}
-    for k, v in now.items():
+    for k, v in library_versions().items():
         b = before.get(k, "unrecorded")
         out[k] = b if b == v or b.endswith(f", then {v}") else f"{b}, then {v}"
     return out
