@@ -1,14 +1,22 @@
-"""The documented command lines are the real ones: every flag written after `locokit <command>` in the README,
-docs/ or a committed card or config is one of that command's options, and every option is documented."""
+"""The documented interfaces are the real ones: every flag written after `locokit <command>` in the README, docs/,
+scripts/ or a committed card or config is one of that command's options; every option and every config key is
+documented."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import re
+import typing
 from pathlib import Path
 
 from deploy.cli import COMMANDS
+from deploy.config import RobotConfig, _RunFile
+from deploy.training.adversary_config import _AdversaryFile
+from deploy.training.config import _TrainFile
+from deploy.training.robustify import _RobustifyFile
+from hw_bridge.imu_config import ImuConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 DOCS = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
@@ -76,3 +84,32 @@ def test_every_option_of_every_command_is_documented():
 def test_docs_cli_md_has_a_section_for_every_command():
     cli = (ROOT / "docs" / "cli.md").read_text()
     assert not [name for name in COMMANDS if f"`locokit {name}`" not in cli]
+
+
+def _keys(cls: type, where: str, seen: set[type]):
+    """(dotted key, name) of every field of a config dataclass and of the dataclasses its fields hold."""
+    if cls in seen:
+        return
+    seen.add(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        yield f"{where}.{f.name}", f.name
+        for t in (hints[f.name], *typing.get_args(hints[f.name])):
+            for inner in (t, *typing.get_args(t)):
+                if isinstance(inner, type) and dataclasses.is_dataclass(inner):
+                    yield from _keys(inner, f"{where}.{f.name}", seen)
+
+
+def test_every_config_key_is_named_in_the_docs():
+    # a key counts as documented where it is written in code (`key`, or inside `[table] key = ...`) in prose or
+    # tables; code blocks do not count, since an example config is not its explanation
+    words = {w for p in DOCS for line in p.read_text().splitlines() if not line.startswith("```")
+             for span in re.findall(r"`([^`]+)`", line) for w in re.findall(r"[A-Za-z_]\w*", span)}
+    seen: set[type] = set()
+    keys = [k for cls, where in ((_RunFile, "run config"), (RobotConfig, "robot file"), (_TrainFile, "training config"),
+                                 (_AdversaryFile, "adversary config"), (_RobustifyFile, "robustify config"),
+                                 (ImuConfig, "[imu] table"))
+            for k in _keys(cls, where, seen)]
+    assert len(keys) > 250, f"only {len(keys)} config keys found"
+    missing = [dotted for dotted, name in keys if name not in words]
+    assert not missing, f"config keys in no doc: {missing}"
