@@ -29,6 +29,10 @@ def test_lockstep_run_writes_a_summary_and_a_log_that_reads_back(tmp_path):
     s = json.loads(summary.read_text())
     for field in ("ticks", "sim_time_s", "wall_time_s", "fell", "fall_time_s", "mean_base_velocity", "events"):
         assert field in s
+    doc = (ROOT / "docs" / "cli.md").read_text()
+    table = doc[doc.index("### The run summary (`--summary-json`)"):]
+    table = table[:table.index("\n\n", table.index("| field |"))]
+    assert not [k for k in s if f"`{k}`" not in table], "summary fields not in docs/cli.md's table"
     assert s["ticks"] == 150 and s["fell"] is False
     counts: dict[str, int] = {}
     with log.open("rb") as fh:
