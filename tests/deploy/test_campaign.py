@@ -16,6 +16,7 @@ from deploy.campaign import CampaignSettings, run_campaign, shrink
 from deploy.config import load_run_config
 from deploy.policy_eval import DaemonSession
 from tests.deploy.processes import ROOT
+from tests.docs_fields import undocumented
 
 
 def cfg():
@@ -41,6 +42,7 @@ def test_shrink_finds_a_scale_between_safe_and_falling():
     r = shrink(cfg(), "st3", CampaignSettings(trials=2, episode_s=3.0, scale=4.0, seed=1), steps=2)
     assert r["smallest_falling_scale"] is not None and r["largest_safe_scale"] < r["smallest_falling_scale"] <= 4.0
     assert len(r["tried"]) == 3
+    assert not undocumented(r, "attacks.md")
 
 
 def test_the_command_writes_the_json_the_issue_names(tmp_path):
@@ -53,6 +55,8 @@ def test_the_command_writes_the_json_the_issue_names(tmp_path):
     for key in ("trials", "falls", "fall_rate", "time_to_fall_mean_s", "time_to_fall_min_s", "roll_rate_at_fall_mean"):
         assert key in d
     assert "fall rate" in p.stdout
+    assert d["falls"] and any(r["watchdog_trip"] for r in d["results"])   # a fall's and a trip's keys are there
+    assert not undocumented(d, "attacks.md")
 
 
 def test_a_fixed_command_is_walked_in_every_trial_with_the_random_campaigns_seeds():

@@ -14,6 +14,7 @@ from deploy.compare import compare_runs
 from deploy.compare_align import overlap_r
 from deploy.log_reader import read_run
 from tests.deploy.mcap_samples import lockstep_log, rewrite_log
+from tests.docs_fields import undocumented
 
 SHIFT_TICKS = 10  # 200 ms at 50 Hz
 
@@ -51,6 +52,7 @@ def test_a_run_against_itself_has_zero_error_r_one_and_no_shift(logs, tmp_path):
     assert m["tracking"]["a"] == m["tracking"]["b"] and m["tracking"]["a"]["walk_samples"] == 100
     for name in ("metrics.json", "joints.png", "base.png", "report.html"):
         assert (tmp_path / name).stat().st_size > 0, name
+    assert not undocumented(m, "compare.md", dynamic=("joints",))   # every key of metrics.json, docs/compare.md
 
 
 def test_xcorr_of_itself_finds_no_shift(logs, tmp_path):
@@ -103,6 +105,7 @@ def test_stop_and_fall_are_timed_from_the_alignment_point(logs, tmp_path):
     i = int(np.argmin(np.abs(state.t_s - 3.0)))
     assert stop["b"]["trip"]["roll_rate_rad_s"] == state["base_ang_vel_body"][i, 0]
     assert stop["difference_s"] is None  # A has no stop
+    assert not undocumented(m, "compare.md", dynamic=("joints",))   # with a stop's and a fall's keys
 
 
 def test_overlap_normalised_correlation_finds_shifts_the_raw_sum_misses():
@@ -211,6 +214,7 @@ def test_windowed_alignment_recovers_a_slowly_drifting_copy_that_one_global_shif
     assert tr["drift_s"] == pytest.approx(float(_drift_s(t[-1]) - _drift_s(t[0])), abs=0.01)
     assert tr["stretch"] == pytest.approx(0.01, abs=0.005)
     assert 0.3 < tr["gait_period_s"] < 0.8 and tr["search_s"] == pytest.approx(tr["gait_period_s"] / 2)
+    assert not undocumented(win, "compare.md", dynamic=("joints",))   # with the windowed track's keys
 
 
 def test_windowed_alignment_of_a_run_with_itself_tracks_no_shift(drifting, tmp_path):

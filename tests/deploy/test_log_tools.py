@@ -15,6 +15,7 @@ from deploy import cli
 from deploy.log_reader import read_run
 from deploy.log_tools import log_info, recover_log
 from tests.deploy.mcap_samples import lockstep_log, read_messages
+from tests.docs_fields import undocumented
 
 TICKS = 200  # 4 s at 50 Hz
 PER_TICK = ("sensors", "truth", "state", "joint_command", "status")
@@ -58,6 +59,7 @@ def test_info_summarises_topics_rates_duration_events_and_metadata(log):
     md = s["metadata"]
     assert md["robot"] == "a1" and md["seed"] == 0 and md["lockstep"] is True and md["twist"] == [0.4, 0.0, 0.0]
     assert s["messages"] == len(read_messages(log))
+    assert not undocumented(s, "compare.md")   # `log info --json` is this summary
 
 
 def test_info_on_a_cut_file_summarises_what_is_readable(cut):

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from deploy.config import load_run_config
 from deploy.runner import run_daemon
+from tests.docs_fields import undocumented
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -44,3 +45,4 @@ def test_daemon_and_sim_process_stand_the_a1_over_zenoh(tmp_path):
     assert 0.25 < h["standing"] < 0.32
     rep = json.loads(report.read_text())
     assert rep["commands"] >= 200 and rep["rejected_commands"] == 0, err
+    assert not undocumented(rep, "cli.md")   # `locokit sim --report-json`

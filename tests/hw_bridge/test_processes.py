@@ -10,6 +10,7 @@ import subprocess
 import pytest
 
 from tests.deploy.processes import ROOT, free_port, locokit, stop
+from tests.docs_fields import undocumented
 
 
 def write_hw_config(tmp_path, name: str = "a1_hw.toml", imu_stale_s: float | None = None):
@@ -46,6 +47,7 @@ def test_the_daemon_stands_the_emulated_robot_and_releases_its_motors_on_exit(tm
     assert r["enter_motor_mode"] == 12 and r["released_at_s"] is not None, errs
     assert not r["fell_under_control"]    # it sinks only once the daemon damps (kp 0) on its way out
     assert r["firmware_timeouts"] == 0    # the daemon exits motor mode itself; no motor had to time out
+    assert not undocumented(r, "hardware.md", dynamic=("frames_received", "replies_sent", "bus_busy_s"))
 
 
 def test_start_up_with_a_silent_motor_is_refused_before_any_motor_is_enabled(tmp_path):
