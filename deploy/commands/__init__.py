@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
+from typing import Any
 
 
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
@@ -22,3 +24,61 @@ def twist(text: str) -> tuple[float, float, float]:
     if len(parts) != 3 or not all(math.isfinite(v) for v in parts):
         raise argparse.ArgumentTypeError(f"expected VX,VY,WZ (three finite numbers, m/s m/s rad/s), got {text!r}")
     return parts  # type: ignore[return-value]
+
+
+# Numeric flags are checked as they are parsed, so that a count or a time that cannot be meant is refused with
+# argparse's "argument --flag: ..." and exit status 2, before anything is loaded or run.
+
+def _number(text: str, kind: type, ok, expected: str):
+    try:
+        value = kind(text)
+    except ValueError:
+        value = None
+    if value is None or not math.isfinite(value) or not ok(value):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1 (trials, environments, iterations, worker processes)."""
+    return _number(text, int, lambda v: v >= 1, "an integer >= 1")
+
+
+def count(text: str) -> int:
+    """An argparse type: an integer >= 0 (a number of trials that may be none; a seed)."""
+    return _number(text, int, lambda v: v >= 0, "an integer >= 0")
+
+
+def positive_float(text: str) -> float:
+    """An argparse type: a finite number > 0 (durations, rates, limits)."""
+    return _number(text, float, lambda v: v > 0, "a finite number > 0")
+
+
+def non_negative_float(text: str) -> float:
+    """An argparse type: a finite number >= 0 (scales, start times, tolerances)."""
+    return _number(text, float, lambda v: v >= 0, "a finite number >= 0")
+
+
+def output_file(text: str) -> Path:
+    """An argparse type: a file to write at the end of a run, whose folder must exist now, so that a long run is
+    refused at once rather than losing its results when it ends."""
+    path = Path(text)
+    if not path.parent.is_dir():
+        raise argparse.ArgumentTypeError(f"no such directory {str(path.parent)!r} to write {text!r} in")
+    return path
+
+
+def _strict(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    return value
+
+
+def write_json(path: Path, value: Any, default: Any = None) -> None:
+    """Write a command's results as strict JSON: a figure that is not a number (NaN, ±inf) is written as null,
+    which every JSON reader accepts, where Python's default `NaN` is refused by most. `default` as json.dumps's."""
+    path.write_text(json.dumps(_strict(value), indent=2, allow_nan=False, default=default) + "\n")

@@ -8,7 +8,7 @@ from pathlib import Path
 from attacker.sources import SOURCES, parse_options
 from bus.errors import ConfigError
 from deploy.attack_process import run_attack
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, count, non_negative_float, positive_float
 from deploy.config import load_run_config
 
 
@@ -26,10 +26,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--source", required=True, metavar="SOURCE",
                    help=f"the attack source: one of {', '.join(sorted(SOURCES))}, or a learned adversary's file "
                    "(adversary.pt or its adversary.toml contract)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the source's random draws (default 0)")
-    p.add_argument("--rate-hz", type=float, help="frames per second (default: the daemon's tick rate)")
-    p.add_argument("--duration", type=float, help="seconds to attack (default: until Ctrl-C)")
-    p.add_argument("--scale", type=float, default=1.0,
+    p.add_argument("--seed", type=count, default=0, help="seed of the source's random draws (default 0)")
+    p.add_argument("--rate-hz", type=positive_float, help="frames per second (default: the daemon's tick rate)")
+    p.add_argument("--duration", type=positive_float, help="seconds to attack (default: until Ctrl-C)")
+    p.add_argument("--scale", type=non_negative_float, default=1.0,
                    help="multiply every proposal (default 1; above 1 the daemon clamps it to its envelope)")
     p.add_argument("--set", dest="options", action="append", default=[], metavar="NAME=VALUE",
                    help="a source option, repeatable, e.g. base_force=0,20,0 or interval_s=3 (docs/attacks.md)")

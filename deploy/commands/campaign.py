@@ -3,14 +3,22 @@
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 from pathlib import Path
 from typing import Any
 
 from bus.errors import ConfigError
 from deploy.campaign import CampaignSettings, run_campaign, shrink
-from deploy.commands import add_config_argument, twist
+from deploy.commands import (
+    add_config_argument,
+    count,
+    non_negative_float,
+    output_file,
+    positive_float,
+    positive_int,
+    twist,
+    write_json,
+)
 from deploy.config import load_run_config
 
 
@@ -31,12 +39,14 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--command", type=twist, metavar="VX,VY,WZ", help="walk this command in every trial instead of a "
                    "random one within ±0.5 each (the paper's didactic experiment: 0.4,0,0); refused outside the "
                    "policy's command ranges")
-    p.add_argument("--settle-jitter", type=float, metavar="S", help="each trial walks 0.5 s + U(0, S) before the "
+    p.add_argument("--settle-jitter", type=non_negative_float, metavar="S",
+                   help="each trial walks 0.5 s + U(0, S) before the "
                    "attack is armed, so a deterministic attack meets the gait at another phase in each trial (default "
                    "1 with --command, whose trials would otherwise all be the same episode; 0 with random commands)")
-    p.add_argument("--trials", type=int, default=100, help="episodes (default 100)")
-    p.add_argument("--duration", type=float, default=10.0, help="seconds of attack per episode (default 10)")
-    p.add_argument("--scale", type=float, default=1.0, help="the envelope's scale (default 1: the robot's)")
+    p.add_argument("--trials", type=positive_int, default=100, help="episodes (default 100)")
+    p.add_argument("--duration", type=positive_float, default=10.0, help="seconds of attack per episode (default 10)")
+    p.add_argument("--scale", type=non_negative_float, default=1.0,
+                   help="the envelope's scale (default 1: the robot's)")
     p.add_argument("--estimator", choices=("truth", "ekf"), default="truth",
                    help="state the policy observes (default truth, as eval-policy: the policy's own robustness)")
     p.add_argument("--attack-state", choices=("estimate", "truth"), default="estimate",
@@ -48,11 +58,11 @@ def parser() -> argparse.ArgumentParser:
                    "separated: lin_vel, ang_vel, orientation (with --estimator ekf: which of the estimate's inputs "
                    "changes what an attack does; the watchdog and the attack keep the estimate)")
     p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
-    p.add_argument("--seed", type=int, default=0, help="seed of the commands, the attacks and the sim (default 0)")
-    p.add_argument("--jobs", type=int, default=2, help="worker processes (default 2: both cores here)")
+    p.add_argument("--seed", type=count, default=0, help="seed of the commands, the attacks and the sim (default 0)")
+    p.add_argument("--jobs", type=positive_int, default=2, help="worker processes (default 2: both cores here)")
     p.add_argument("--shrink", action="store_true", help="bisect the envelope scale in [0, --scale] for the smallest "
                    "that still makes the robot fall (6 steps, --trials each)")
-    p.add_argument("--json", type=Path, help="write the summary and every trial to this JSON file")
+    p.add_argument("--json", type=output_file, help="write the summary and every trial to this JSON file")
     p.add_argument("--card", type=Path, help="write the result into this adversary card's evaluation section "
                    "(e.g. configs/adversaries/<name>/CARD.md)")
     return p
@@ -100,7 +110,7 @@ def main(argv: list[str]) -> int:
         result = run_campaign(cfg, args.attack, settings, options=options, jobs=args.jobs)
         text = format_results(result)
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     if args.card:
         if args.shrink:
             raise ConfigError("--card: only for a campaign, not --shrink")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from deploy.commands import non_negative_float, positive_float
 from deploy.compare import ALIGN_CHOICES, compare_runs
 from deploy.progress import byte_bar
 
@@ -24,12 +25,14 @@ def parser() -> argparse.ArgumentParser:
                    "cross-correlation of joint positions; none: the logs' own clocks; auto (default): events when "
                    "both logs have one, else xcorr; windowed: auto's shift, then re-aligned per --window-s window "
                    "(a slowly varying shift, tracked and reported: phase drift is not counted as error)")
-    p.add_argument("--window-s", type=float, default=2.0, help="windowed: window length, s (default 2; hop half)")
-    p.add_argument("--search-s", type=float, default=None,
+    p.add_argument("--window-s", type=positive_float, default=2.0,
+                   help="windowed: window length, s (default 2; hop half)")
+    p.add_argument("--search-s", type=positive_float, default=None,
                    help="windowed: each window's shift within ± this of the previous one's, s (default: half of "
                    "A's dominant joint period, the gait's)")
-    p.add_argument("--max-shift", type=float, default=5.0, help="xcorr: largest shift searched, s (default 5)")
-    p.add_argument("--dtw-window", type=float, default=0.5, help="DTW band, s (default 0.5)")
+    p.add_argument("--max-shift", type=non_negative_float, default=5.0,
+                   help="xcorr: largest shift searched, s (default 5)")
+    p.add_argument("--dtw-window", type=non_negative_float, default=0.5, help="DTW band, s (default 0.5)")
     p.add_argument("--no-plots", action="store_true", help="metrics.json only: no PNG, no report.html")
     p.add_argument("--progress", choices=("auto", "on", "off"), default="auto",
                    help="progress bars while reading (auto: when stderr is a terminal)")

@@ -7,7 +7,7 @@ import getpass
 import os
 import socket
 
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, positive_float
 from deploy.config import load_run_config
 from deploy.console.app import run_console
 from deploy.console.link import LinkOptions
@@ -51,11 +51,11 @@ def parser() -> argparse.ArgumentParser:
                    "policy (give the one the daemon runs)")
     p.add_argument("--id", dest="console_id", default=None,
                    help="this console's name on the bus (default user@host:pid)")
-    p.add_argument("--heartbeat-hz", type=float, default=20.0,
+    p.add_argument("--heartbeat-hz", type=positive_float, default=20.0,
                    help="heartbeat and twist publish rate, 10..200 Hz (default 20)")
-    p.add_argument("--max-accel", type=float, default=0.5,
+    p.add_argument("--max-accel", type=positive_float, default=0.5,
                    help="how fast the sent vx/vy follow the target, m/s^2 (default 0.5)")
-    p.add_argument("--max-yaw-accel", type=float, default=1.0,
+    p.add_argument("--max-yaw-accel", type=positive_float, default=1.0,
                    help="how fast the sent yaw rate follows the target, rad/s^2 (default 1.0)")
     p.add_argument("--gamepad", metavar="DEV",
                    help="an evdev gamepad, /dev/input/eventN or 'auto'; hold BTN_TR (right shoulder) to run, "

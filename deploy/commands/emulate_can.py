@@ -3,10 +3,8 @@
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, count, output_file, positive_float, write_json
 from deploy.config import load_run_config
 
 
@@ -21,8 +19,8 @@ def parser() -> argparse.ArgumentParser:
         "(docs/hardware.md).",
     )
     add_config_argument(p)
-    p.add_argument("--duration", type=float, help="stop after this many seconds (default: until Ctrl-C)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the IMU noise (default 0)")
+    p.add_argument("--duration", type=positive_float, help="stop after this many seconds (default: until Ctrl-C)")
+    p.add_argument("--seed", type=count, default=0, help="seed of the IMU noise (default 0)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
                    help="inject a fault, KIND:TARGET[=PARAM][@START[+DURATION]] with KIND drop, delay (PARAM ms), "
                    "duplicate, corrupt, wrong_id, silent (a joint) or busoff (a bus); START: seconds after the motors "
@@ -30,9 +28,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--release", choices=("on-stiffness", "at-start"), default="on-stiffness",
                    help="when physics starts: when a motor is first commanded with stiffness (default), or at once "
                    "(the robot drops limp)")
-    p.add_argument("--imu-rate-hz", type=float, default=None,
+    p.add_argument("--imu-rate-hz", type=positive_float, default=None,
                    help="IMU and truth publishing rate (default: [can.imu] rate_hz)")
-    p.add_argument("--report-json", type=Path, help="write the emulator's report here")
+    p.add_argument("--report-json", type=output_file, help="write the emulator's report here")
     return p
 
 
@@ -44,7 +42,7 @@ def main(argv: list[str]) -> int:
     report = run_emulator(cfg, faults=args.fault, seed=args.seed, duration_s=args.duration,
                           release=args.release.replace("-", "_"), imu_rate_hz=args.imu_rate_hz)
     if args.report_json:
-        args.report_json.write_text(json.dumps(report.as_dict(), indent=2) + "\n")
+        write_json(args.report_json, report.as_dict())
     r = report
     print(f"locokit emulate-can: {r.steps} physics steps, {r.sim_time_s:.2f} s simulated "
           f"({r.real_time_factor:.3f}x real time after release, {r.skipped_steps} skipped); "

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
+from deploy.commands import count, output_file, positive_int, write_json
 from deploy.training.adversary_config import load_adversary_config
 
 
@@ -20,9 +20,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, type=Path, help="the adversary's training config")
     p.add_argument("--adversary", type=Path, help="the exported adversary's contract (default: none, no attack)")
     p.add_argument("--policy", type=Path, help="attack this policy contract instead of the config's")
-    p.add_argument("--envs", type=int, default=256, help="episodes, one per environment (default 256)")
-    p.add_argument("--seed", type=int, default=12345, help="seed of the environments (default 12345)")
-    p.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    p.add_argument("--envs", type=positive_int, default=256, help="episodes, one per environment (default 256)")
+    p.add_argument("--seed", type=count, default=12345, help="seed of the environments (default 12345)")
+    p.add_argument("--json", type=output_file, help="write the figures to this JSON file")
     return p
 
 
@@ -49,7 +49,7 @@ def main(argv: list[str]) -> int:
     result = {"adversary": str(args.adversary) if args.adversary else None, "policy": str(cfg.policy_contract.path),
               **result}
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     t = result["time_to_fall_mean_s"]
     print(f"locokit eval-adversary: {result['falls']}/{result['episodes']} fell ({result['fall_rate']:.1%}), "
           f"time to fall {'-' if t is None else f'{t:.2f} s'}, mean |Δ| per tick {result['mean_abs_delta']:.4f} of "

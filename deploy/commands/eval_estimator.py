@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 from typing import Any
 
 from bus.errors import ConfigError
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, count, output_file, positive_float, write_json
 from deploy.config import load_run_config
 from deploy.estimator_eval import TARGETS, accuracy_run, walk_run
 
@@ -24,10 +22,11 @@ def parser() -> argparse.ArgumentParser:
     )
     add_config_argument(p)
     p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
-    p.add_argument("--duration", type=float, default=60.0, help="seconds of walking per run (default 60)")
-    p.add_argument("--segment", type=float, default=5.0, help="seconds per command in the accuracy run (default 5)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the commands and the sim's noise (default 0)")
-    p.add_argument("--json", type=Path, help="write the figures to this JSON file")
+    p.add_argument("--duration", type=positive_float, default=60.0, help="seconds of walking per run (default 60)")
+    p.add_argument("--segment", type=positive_float, default=5.0,
+                   help="seconds per command in the accuracy run (default 5)")
+    p.add_argument("--seed", type=count, default=0, help="seed of the commands and the sim's noise (default 0)")
+    p.add_argument("--json", type=output_file, help="write the figures to this JSON file")
     return p
 
 
@@ -54,12 +53,10 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"{args.config}: eval-estimator needs a policy (--policy, or [daemon] policy)")
     if not (args.duration > 0 and args.segment > 0):
         raise ConfigError(f"--duration and --segment: expected > 0 s, got {args.duration} and {args.segment}")
-    if args.json is not None and not args.json.parent.is_dir():
-        raise ConfigError(f"{args.json}: no such directory {args.json.parent}")
     results = {"config": str(cfg.path), "robot": cfg.robot.name, "policy": str(cfg.policy_path),
                "accuracy": accuracy_run(cfg, args.duration, args.segment, args.seed),
                "walk": walk_run(cfg, duration_s=args.duration, seed=args.seed)}
     print(format_results(results))
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        write_json(args.json, results)
     return 0

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Any
 
 from bus.errors import ConfigError
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, count, output_file, positive_int, write_json
 from deploy.config import load_run_config
 from deploy.policy_eval import PUSH_KINDS, EvalSettings, evaluate
 
@@ -45,13 +44,14 @@ def parser() -> argparse.ArgumentParser:
                    help="state the policy observes (default truth: the policy's own figures, whatever the config says)")
     p.add_argument("--suite", type=_suites,
                    help="comma-separated: walk,tracking,push (default all; push alone with --push-trial)")
-    p.add_argument("--push-trials", type=int, default=200, help="trials per push kind (default 200)")
+    p.add_argument("--push-trials", type=positive_int, default=200, help="trials per push kind (default 200)")
     p.add_argument("--push-trial", type=_push_trial, action="append", default=[], metavar="KIND:N",
                    help="run only this push trial of the seed's suite (repeatable), exactly as the full suite runs it: "
                    "e.g. constant:19 to look again at a fall an earlier --json listed")
-    p.add_argument("--seed", type=int, default=0, help="seed of the trials' commands, pushes and sim noise")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes for tracking and push trials (default 1)")
-    p.add_argument("--json", type=Path, help="write every result to this JSON file")
+    p.add_argument("--seed", type=count, default=0, help="seed of the trials' commands, pushes and sim noise")
+    p.add_argument("--jobs", type=positive_int, default=1,
+                   help="worker processes for tracking and push trials (default 1)")
+    p.add_argument("--json", type=output_file, help="write every result to this JSON file")
     p.add_argument("--card", type=Path, help="write the summary into this policy card's evaluation section")
     return p
 
@@ -79,9 +79,6 @@ def main(argv: list[str]) -> int:
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator, watchdog=args.watchdog)
     if cfg.policy_path is None:
         raise ConfigError(f"{args.config}: eval-policy needs a policy (--policy, or [daemon] policy in the config)")
-    for path in (args.json, args.card):  # refuse now, not after an hour of trials
-        if path is not None and not path.parent.is_dir():
-            raise ConfigError(f"{path}: no such directory {path.parent}")
     if args.card is not None and args.push_trial:
         raise ConfigError("--card with --push-trial: a card's evaluation is the whole suite, not chosen trials")
     if args.card is not None and not args.card.is_file():
@@ -92,7 +89,7 @@ def main(argv: list[str]) -> int:
     text = format_results(results)
     print(text)
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2) + "\n")
+        write_json(args.json, results)
     if args.card:
         from deploy.training.export import write_evaluation
 

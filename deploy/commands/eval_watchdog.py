@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
-from pathlib import Path
 from typing import Any
 
-from deploy.commands import add_config_argument
+from bus.errors import ConfigError
+from deploy.commands import add_config_argument, count, output_file, positive_int, write_json
 from deploy.config import load_run_config
 from deploy.watchdog_eval import WatchdogEvalSettings, evaluate_watchdog
 
@@ -33,15 +32,15 @@ def parser() -> argparse.ArgumentParser:
     add_config_argument(p)
     p.add_argument("--policy", help="policy contract; overrides [daemon] policy")
     p.add_argument("--estimator", choices=("ekf", "truth"), help="overrides [daemon] estimator")
-    p.add_argument("--walks", type=int, default=5, help="60 s walks at mixed commands (default 5)")
-    p.add_argument("--push-trials", type=int, default=40, help="push trials per kind and scale (default 40)")
+    p.add_argument("--walks", type=count, default=5, help="60 s walks at mixed commands (default 5)")
+    p.add_argument("--push-trials", type=count, default=40, help="push trials per kind and scale (default 40)")
     p.add_argument("--scales", type=_scales, default=(1.0, 2.5),
                    help="push magnitudes as multiples of max_push_force_n (default 1,2.5)")
-    p.add_argument("--seed", type=int, default=0,
+    p.add_argument("--seed", type=count, default=0,
                    help="seed of commands, pushes and sim noise (default 0); walk i runs at seed + i, so nearby "
                    "seeds share walks: step it by at least --walks for new ones")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
-    p.add_argument("--json", type=Path, help="write every trial and the summaries to this JSON file")
+    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes (default 1)")
+    p.add_argument("--json", type=output_file, help="write every trial and the summaries to this JSON file")
     return p
 
 
@@ -63,11 +62,13 @@ def format_results(r: dict[str, Any]) -> str:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
+    if args.walks == 0 and args.push_trials == 0:
+        raise ConfigError("--walks 0 and --push-trials 0: no trials to run (expected at least one of them >= 1)")
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
     settings = WatchdogEvalSettings(walks=args.walks, push_trials=args.push_trials, push_scales=args.scales,
                                     seed=args.seed)
     result = evaluate_watchdog(cfg, settings, jobs=args.jobs)
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        write_json(args.json, result)
     print(format_results(result))
     return 0

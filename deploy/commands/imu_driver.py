@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, positive_float, positive_int
 from deploy.imu_driver import driver_settings, run_imu_driver
 
 
@@ -19,8 +19,8 @@ def parser() -> argparse.ArgumentParser:
     )
     add_config_argument(p)
     p.add_argument("--port", help="serial device or pyserial URL (default: [imu].port)")
-    p.add_argument("--baud", type=int, help="baud rate (default: [imu].baud)")
-    p.add_argument("--duration", type=float, help="seconds to run (default: until Ctrl-C)")
+    p.add_argument("--baud", type=positive_int, help="baud rate (default: [imu].baud)")
+    p.add_argument("--duration", type=positive_float, help="seconds to run (default: until Ctrl-C)")
     return p
 
 

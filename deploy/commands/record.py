@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from deploy.commands import add_config_argument
+from deploy.commands import add_config_argument, positive_float
 from deploy.config import load_run_config
 from deploy.recorder import record_bus
 
@@ -21,7 +21,7 @@ def parser() -> argparse.ArgumentParser:
     )
     add_config_argument(p)
     p.add_argument("--out", type=Path, required=True, help="the log to write (.mcap)")
-    p.add_argument("--duration", type=float, help="seconds to record (default: until Ctrl-C)")
+    p.add_argument("--duration", type=positive_float, help="seconds to record (default: until Ctrl-C)")
     return p
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from deploy.commands import count
 from deploy.commands.run import format_summary
 from deploy.replay import replay
 
@@ -21,7 +22,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("log", type=Path, help="the logged run (.mcap); a cut file: `locokit log recover` it first")
     p.add_argument("--out", type=Path, required=True, help="the replay's log (.mcap)")
     p.add_argument("--config", type=Path, help="run config to use (default: the path logged in the metadata)")
-    p.add_argument("--seed", type=int, help="seed of the sim's noise (default: the logged seed)")
+    p.add_argument("--seed", type=count, help="seed of the sim's noise (default: the logged seed)")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return p
 

@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from bus.errors import ConfigError
+from deploy.commands import count, positive_int
 from deploy.training.robustify import load_robustify_config
 
 
@@ -26,9 +27,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--fraction", type=float, help="share of environments under attack (default: the config's)")
     p.add_argument("--anchor-coef", type=float,
                    help="hold the actor near its start on the unattacked environments, 0 = off (default: the config's)")
-    p.add_argument("--max-iterations", type=int, help="finetuning iterations after the critic's warm-up")
-    p.add_argument("--num-envs", type=int, help="environments (default: the training config's [task] num_envs)")
-    p.add_argument("--seed", type=int, help="seed (default: the config's)")
+    p.add_argument("--max-iterations", type=positive_int, help="finetuning iterations after the critic's warm-up")
+    p.add_argument("--num-envs", type=positive_int,
+                   help="environments (default: the training config's [task] num_envs)")
+    p.add_argument("--seed", type=count, help="seed (default: the config's)")
     p.add_argument("--run-dir", type=Path, help="checkpoints and log (default: the config's run_dir)")
     p.add_argument("--export-dir", type=Path, help="where the finetuned policy goes (default: the config's)")
     p.add_argument("--no-export", action="store_true", help="train only")

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from deploy.commands import add_config_argument, twist
+from deploy.commands import add_config_argument, count, non_negative_float, output_file, twist, write_json
 from deploy.config import load_run_config
 from deploy.runner import run_daemon
 
@@ -29,22 +28,22 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--attack", metavar="SOURCE",
                    help="run an attack source inside the daemon (st1..st4, constant, sinusoid, replay, learned; "
                    "docs/attacks.md), armed at --attack-start; the robot's [attack] envelope bounds it")
-    p.add_argument("--attack-start", type=float, default=0.0, metavar="T",
+    p.add_argument("--attack-start", type=non_negative_float, default=0.0, metavar="T",
                    help="seconds on the run's clock at which --attack is armed (default 0)")
     p.add_argument("--attack-set", action="append", default=[], metavar="KEY=VALUE",
                    help="an option of the attack source, e.g. --attack-set base_force=0,20,0 (repeatable)")
-    p.add_argument("--attack-scale", type=float, metavar="S",
+    p.add_argument("--attack-scale", type=non_negative_float, metavar="S",
                    help="scale the robot's attack envelope (above 1: simulation only, past the field limits)")
     p.add_argument("--lockstep", action="store_true", help="simulated time, in-process bus and bridge")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds on the run's clock (default 20)")
+    p.add_argument("--duration", type=non_negative_float, default=20.0, help="seconds on the run's clock (default 20)")
     p.add_argument("--twist", type=twist, default=(0.0, 0.0, 0.0),
                    help="constant operator command VX,VY,WZ in m/s, m/s, rad/s (default 0,0,0); "
                    "clamped to the policy's command ranges; a twist on the bus replaces it")
     p.add_argument("--mode", choices=("idle", "stand", "walk"),
                    help="mode to reach at start-up (default: walk with a policy, else stand); walk stands first")
-    p.add_argument("--seed", type=int, default=0, help="seed of the sim's noise (default 0)")
+    p.add_argument("--seed", type=count, default=0, help="seed of the sim's noise (default 0)")
     p.add_argument("--log", type=Path, help="record every bus message to this MCAP file")
-    p.add_argument("--summary-json", type=Path, help="write the run summary to this JSON file")
+    p.add_argument("--summary-json", type=output_file, help="write the run summary to this JSON file")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return p
 
@@ -98,7 +97,7 @@ def main(argv: list[str]) -> int:
                          mode=args.mode, log_path=args.log, attack=args.attack, attack_start_s=args.attack_start,
                          attack_options=parse_options(args.attack_set) if args.attack_set else None)
     if args.summary_json:
-        args.summary_json.write_text(json.dumps(summary, indent=2) + "\n")
+        write_json(args.summary_json, summary)
     if not args.quiet:
         print(format_summary(summary))
     return 0

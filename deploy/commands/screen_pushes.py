@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 from pathlib import Path
 
 from bus.errors import ConfigError
+from deploy.commands import count, output_file, write_json
 from deploy.contract import COMMAND_KEYS
 from deploy.training.config import load_train_config
 from deploy.training.push_screen import PushScreen, load_screen_policy, screen_checkpoints, screen_policy
@@ -31,8 +31,8 @@ def parser() -> argparse.ArgumentParser:
     which.add_argument("--checkpoint", type=Path, nargs="+", help="rsl_rl checkpoints (model_<N>.pt) of the config")
     d = PushScreen()
     p.add_argument("--trials", type=int, default=d.trials, help="in all, half of each kind (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=d.seed, help="the trials' seed (default: %(default)s)")
-    p.add_argument("--json", type=Path, help="write the falls, the tracking RMSE and the walk here as JSON")
+    p.add_argument("--seed", type=count, default=d.seed, help="the trials' seed (default: %(default)s)")
+    p.add_argument("--json", type=output_file, help="write the falls, the tracking RMSE and the walk here as JSON")
     return p
 
 
@@ -50,6 +50,6 @@ def main(argv: list[str]) -> int:
         policy, ranges = load_screen_policy(cfg, args.policy)
         rows = [{"policy": str(args.policy), **screen_policy(cfg, policy, screen, ranges, str(args.policy))}]
     if args.json:
-        args.json.write_text(json.dumps({"config": str(args.config), "screen": dataclasses.asdict(screen),
-                                         "rows": rows}, indent=1, default=str) + "\n")
+        write_json(args.json, {"config": str(args.config), "screen": dataclasses.asdict(screen), "rows": rows},
+                   default=str)
     return 0

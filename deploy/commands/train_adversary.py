@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from deploy.commands import count, non_negative_float, positive_int
 from deploy.training.adversary_config import load_adversary_config
 
 
@@ -20,10 +21,11 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, type=Path, help="e.g. configs/attack/anymal_c_base_force.toml")
     p.add_argument("--policy", type=Path, help="the policy contract to attack (default: the config's policy)")
     p.add_argument("--resume", type=Path, help="continue from this checkpoint")
-    p.add_argument("--max-iterations", type=int, help="total iterations (default: the config's)")
-    p.add_argument("--num-envs", type=int, help="environments (default: the config's [task] num_envs)")
-    p.add_argument("--lipschitz", type=float, help="λ, the Lipschitz penalty's weight (default: the config's)")
-    p.add_argument("--seed", type=int, help="seed (default: the config's)")
+    p.add_argument("--max-iterations", type=positive_int, help="total iterations (default: the config's)")
+    p.add_argument("--num-envs", type=positive_int, help="environments (default: the config's [task] num_envs)")
+    p.add_argument("--lipschitz", type=non_negative_float,
+                   help="λ, the Lipschitz penalty's weight (default: the config's)")
+    p.add_argument("--seed", type=count, help="seed (default: the config's)")
     p.add_argument("--run-dir", type=Path, help="checkpoints and log (default: the config's run_dir)")
     p.add_argument("--export-dir", type=Path, help="where the adversary goes (default: the config's export_dir)")
     p.add_argument("--no-export", action="store_true", help="train only")

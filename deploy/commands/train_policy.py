@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from deploy.commands import count, positive_int
 from deploy.training.config import load_train_config
 
 
@@ -19,10 +20,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, type=Path, help="training config, e.g. configs/train/a1_flat.toml")
     p.add_argument("--resume", type=Path, help="continue from this checkpoint (networks, optimiser, iteration, "
                    "random generators); the environments start fresh episodes")
-    p.add_argument("--max-iterations", type=int, help="total iterations, counting those before --resume "
+    p.add_argument("--max-iterations", type=positive_int, help="total iterations, counting those before --resume "
                    "(default: the config's [runner] max_iterations)")
-    p.add_argument("--num-envs", type=int, help="environments (default: the config's [task] num_envs)")
-    p.add_argument("--seed", type=int, help="seed (default: the config's)")
+    p.add_argument("--num-envs", type=positive_int, help="environments (default: the config's [task] num_envs)")
+    p.add_argument("--seed", type=count, help="seed (default: the config's)")
     p.add_argument("--run-dir", type=Path, help="checkpoints and log (default: the config's run_dir)")
     p.add_argument("--export-dir", type=Path, help="where the exported policy goes (default: the config's)")
     p.add_argument("--no-export", action="store_true", help="train only; export later with locokit export-policy")

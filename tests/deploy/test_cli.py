@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from mcap.reader import make_reader
 
 from bus.codec import decode
@@ -76,3 +77,42 @@ def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
     assert r.returncode == 2 and "walk needs a policy" in r.stderr
     r = _locokit("run", "--config", "configs/a1_sim.toml", "--lockstep", "--policy", str(tmp_path / "none.toml"))
     assert r.returncode == 2 and "no such contract file" in r.stderr
+
+
+# A count or a time no run can mean, and a result file with nowhere to go, are refused as the flags are parsed
+# (exit 2, before anything loads), where they used to run nothing in silence, crash with a traceback, or lose a
+# long run's results when it ended.
+@pytest.mark.parametrize("command, flag, value", [
+    ("campaign", "--trials", "0"), ("campaign", "--trials", "-1"), ("campaign", "--duration", "-1"),
+    ("campaign", "--scale", "-1"), ("campaign", "--jobs", "0"), ("campaign", "--seed", "-1"),
+    ("eval-policy", "--push-trials", "0"), ("eval-policy", "--jobs", "0"), ("eval-watchdog", "--walks", "-1"),
+    ("eval-adversary", "--envs", "0"), ("eval-estimator", "--duration", "nan"), ("run", "--duration", "nan"),
+    ("run", "--duration", "-1"), ("run", "--attack-start", "-5"), ("compare", "--dtw-window", "-1"),
+    ("attack", "--scale", "-1"), ("sim", "--duration", "0"), ("record", "--duration", "-1"),
+    ("emulate-can", "--imu-rate-hz", "-5"), ("console", "--heartbeat-hz", "inf"), ("train-policy", "--num-envs", "0"),
+    ("robustify", "--max-iterations", "0"), ("train-adversary", "--lipschitz", "-1"), ("imu-driver", "--baud", "x"),
+    ("campaign", "--json", "/no/such/dir/out.json"), ("run", "--summary-json", "/no/such/dir/s.json"),
+])
+def test_a_numeric_flag_out_of_range_or_an_output_without_a_folder_is_refused_at_parse(command, flag, value, capsys):
+    from deploy.cli import main
+
+    with pytest.raises(SystemExit) as exit_:
+        main([command, "--config", "configs/a1_sim.toml", flag, value])
+    assert exit_.value.code == 2
+    assert f"argument {flag}: " in capsys.readouterr().err
+
+
+def test_run_duration_0_stays_allowed_it_checks_a_config_and_exits():
+    # docs/hardware.md's set-up step: `locokit run --config … --duration 0` loads and checks a config
+    from deploy.commands.run import parser
+
+    assert parser().parse_args(["--config", "configs/a1_sim.toml", "--duration", "0"]).duration == 0.0
+
+
+def test_results_are_written_as_strict_json_a_nan_as_null(tmp_path):
+    from deploy.commands import write_json
+
+    out = tmp_path / "r.json"
+    write_json(out, {"drift_pct": float("nan"), "rows": [{"x": float("inf")}, 1.5]})
+    assert json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON")) == \
+        {"drift_pct": None, "rows": [{"x": None}, 1.5]}
