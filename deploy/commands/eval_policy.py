@@ -81,6 +81,9 @@ def main(argv: list[str]) -> int:
         raise ConfigError(f"{args.config}: eval-policy needs a policy (--policy, or [daemon] policy in the config)")
     if args.card is not None and args.push_trial:
         raise ConfigError("--card with --push-trial: a card's evaluation is the whole suite, not chosen trials")
+    if args.card is not None and args.suite and set(args.suite) != set(SUITES):
+        raise ConfigError(f"--card with --suite {','.join(args.suite)}: a card's evaluation is the whole suite "
+                          f"({','.join(SUITES)}), which would replace the one it has")
     if args.card is not None and not args.card.is_file():
         raise ConfigError(f"--card {args.card}: no such card (export-policy writes one)")
     settings = EvalSettings(push_trials=args.push_trials, seed=args.seed, push_only=tuple(args.push_trial))

@@ -116,3 +116,14 @@ def test_results_are_written_as_strict_json_a_nan_as_null(tmp_path):
     write_json(out, {"drift_pct": float("nan"), "rows": [{"x": float("inf")}, 1.5]})
     assert json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON")) == \
         {"drift_pct": None, "rows": [{"x": None}, 1.5]}
+
+
+@pytest.mark.parametrize("extra", [["--suite", "walk"], ["--push-trial", "constant:0"]])
+def test_a_card_is_given_only_the_whole_suites_evaluation(extra, tmp_path, capsys):
+    from deploy.cli import main
+
+    card = tmp_path / "CARD.md"
+    card.write_text("# a card\n")
+    assert main(["eval-policy", "--config", "configs/a1_sim.toml", "--card", str(card), *extra]) == 2
+    assert "a card's evaluation is the whole suite" in capsys.readouterr().err
+    assert card.read_text() == "# a card\n"
