@@ -23,3 +23,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   fi
   echo "$want" > "$stamp"
 fi
+# out/ (ignored by git) is where the docs' examples write their logs and JSON: `--log` and `--json` refuse a
+# folder that does not exist rather than lose a run's results at its end.
+mkdir -p out
