@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import functools
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from bus.errors import ContractError
-from bus.records import build_as, require, table
+from bus.records import build_as, load_toml, require, table
 
 # A bad contract is a ContractError to callers (the record builder's own is ConfigError).
 _build = functools.partial(build_as, ContractError)
@@ -188,10 +187,7 @@ def load_adversary_contract(path: Path | str) -> AdversaryContract:
     """Read and check a contract; the network file must exist (it is loaded by `attacker.adversary`)."""
     path = Path(path)
     where = str(path)
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ContractError(f"{where}: cannot read the adversary contract ({exc})") from None
+    doc = load_toml(path, "adversary contract", ContractError)
     if unknown := [k for k in doc if k not in _SECTIONS]:
         raise ContractError(f"{where}: unknown section(s) {unknown}; expected some of {list(_SECTIONS)}")
     adv: _AdversarySection = _build(_AdversarySection, _section(doc, "adversary", where), f"{where} [adversary]")

@@ -11,9 +11,11 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import tomllib
 import types
 import typing
 from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Annotated, Any, Literal, get_args, get_origin, get_type_hints
 
 import numpy as np
@@ -74,6 +76,36 @@ def build_as(error: type[Exception], cls: type, data: Any, where: str) -> Any:
         return build(cls, data, where)
     except ConfigError as exc:
         raise error(str(exc)) from None
+
+
+def load_toml(path: Path | str, what: str, error: type[Exception] = ConfigError) -> dict[str, Any]:
+    """A TOML file (a config, a contract: `what` names it in the errors) as a plain mapping, refused as `error` if it
+    cannot be read, is not TOML, or holds a number that is not finite. TOML has `nan` and `inf` literals; no value
+    of a config or contract may be one (a NaN stand pose or gain, an infinite envelope), and most range checks
+    written as comparisons would let a NaN through, so they are refused here, once, for every file."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: cannot read the {what} ({exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML ({exc})") from None
+    if bad := _non_finite(doc, ""):
+        raise error(f"{path}: {', '.join(bad)}: expected finite numbers (nan and inf are TOML numbers, but no value "
+                    f"of a {what})")
+    return doc
+
+
+def _non_finite(value: Any, where: str) -> list[str]:
+    if isinstance(value, float):
+        return [] if math.isfinite(value) else [f"{where} = {value}"]
+    if isinstance(value, dict):
+        return [b for k, v in value.items() for b in _non_finite(v, f"{where}.{k}" if where else k)]
+    if isinstance(value, list):
+        return [b for i, v in enumerate(value) for b in _non_finite(v, f"{where}[{i}]")]
+    return []
 
 
 def table(doc: Mapping[str, Any], name: str, where: str, error: type[Exception] = ConfigError) -> Mapping[str, Any]:

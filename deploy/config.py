@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -17,7 +16,7 @@ import numpy as np
 
 from attacker.envelope import EnvelopeConfig
 from bus.errors import ConfigError
-from bus.records import build
+from bus.records import build, load_toml
 from bus.zenoh_transport import ZenohConfig
 from deploy.watchdog import WatchdogConfig
 from estimator.leg_odometry import EstimatorConfig
@@ -217,18 +216,8 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _read_toml(path: Path) -> dict[str, Any]:
-    try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such config file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
-
-
 def load_robot_config(path: Path) -> RobotConfig:
-    return build(RobotConfig, _read_toml(path), str(path))
+    return build(RobotConfig, load_toml(path, "robot file"), str(path))
 
 
 SIM_BRIDGES = ("mujoco",)   # bridge kinds with no real robot behind them
@@ -253,7 +242,7 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
                     watchdog: str | None = None, attack_scale: float | None = None) -> RunConfig:
     """Load a run config and its robot file; CLI overrides make a new, re-validated object."""
     path = Path(path).resolve()
-    run = build(_RunFile, _read_toml(path), str(path))
+    run = build(_RunFile, load_toml(path, "run config"), str(path))
     if policy is not None:
         run = dataclasses.replace(run, daemon=dataclasses.replace(run.daemon, policy=str(Path(policy).resolve())))
     if estimator is not None:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import functools
 import math
-import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +17,7 @@ from typing import Any, Literal
 import numpy as np
 
 from bus.errors import ContractError
-from bus.records import build_as, require, table
+from bus.records import build_as, load_toml, require, table
 
 # A bad contract is a ContractError to callers (the record builder's own is ConfigError).
 _build = functools.partial(build_as, ContractError)
@@ -234,10 +233,7 @@ def load_contract(path: Path, robot_joint_names: Sequence[str], control_period_s
     """Read and validate a contract for a robot with these joints, run every `control_period_s`."""
     path = Path(path)
     where = str(path)  # every message starts with the contract file
-    try:
-        doc = tomllib.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
-        raise ContractError(f"{where}: cannot read the contract ({exc})") from None
+    doc = load_toml(path, "contract", ContractError)
     if unknown := [k for k in doc if k not in _SECTIONS]:
         raise ContractError(f"{where}: unknown section(s) {unknown}; expected some of {list(_SECTIONS)}")
     pol: _PolicySection = _build(_PolicySection, _section(doc, "policy", where), f"{where} [policy]")

@@ -10,14 +10,13 @@ import contextlib
 import dataclasses
 import threading
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from bus import topics
 from bus.errors import ConfigError
 from bus.messages import ImuSample
-from bus.records import build
+from bus.records import build, load_toml
 from hw_bridge.imu_config import ImuConfig, imu_config_from
 from hw_bridge.imu_mip import MipFrames, SerialImu
 
@@ -29,10 +28,7 @@ def driver_settings(path: Path, *, port: str | None = None, baud: int | None = N
     from bus.zenoh_transport import ZenohConfig
 
     where = str(path)
-    try:
-        doc = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise ConfigError(f"{where}: cannot read the run config ({exc})") from None
+    doc = load_toml(path, "run config")
     robot_id = doc.get("robot_id")
     if not isinstance(robot_id, str):
         raise ConfigError(f"{where}.robot_id: expected a string, got {robot_id!r}")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -22,7 +21,7 @@ from attacker.adversary_contract import AdversaryTerm, output_indices, terms_fro
 from attacker.adversary_reward import AdversaryReward
 from attacker.envelope import EnvelopeConfig
 from bus.errors import ConfigError, ContractError
-from bus.records import build, to_builtin
+from bus.records import build, load_toml, to_builtin
 from deploy.config import RobotConfig, load_robot_config
 from deploy.contract import PolicyContract, load_contract
 from deploy.training.config import ActorSection, AlgorithmSection, CriticSection, RunnerSection
@@ -180,13 +179,7 @@ def load_adversary_config(path: Path | str, **overrides: Any) -> AdversaryTrainC
     `overrides`: seed, run_dir, export_dir, policy (a contract path), max_iterations, num_envs, lipschitz_coef.
     """
     path = Path(path).resolve()
-    try:
-        with path.open("rb") as fh:
-            raw = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such adversary training config") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    raw = load_toml(path, "adversary training config")
     task_raw = raw.setdefault("task", {})
     if given := [k for k in _FROM_CONTRACT if k in task_raw]:
         raise ConfigError(f"{path} [task] {given}: these come from the policy contract (and the robot file's fall "
@@ -239,8 +232,8 @@ def load_adversary_config(path: Path | str, **overrides: Any) -> AdversaryTrainC
 def _contract_period(path: Path) -> float:
     """The policy's own control period: the environment runs it at that rate, whatever a run config says."""
     try:
-        period = tomllib.loads(path.read_text())["policy"]["control_period_s"]
-    except (OSError, KeyError, TypeError, tomllib.TOMLDecodeError) as exc:
+        period = load_toml(path, "policy contract", ContractError)["policy"]["control_period_s"]
+    except (KeyError, TypeError) as exc:
         raise ContractError(f"{path}: cannot read [policy] control_period_s ({exc})") from None
     if not isinstance(period, (int, float)) or not period > 0:
         raise ContractError(f"{path} [policy] control_period_s: expected a number > 0, got {period!r}")

@@ -8,13 +8,12 @@ relative to the file. The push bound is the robot file's (`max_push_force_n`), n
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
 from bus.errors import ConfigError
-from bus.records import build, to_builtin
+from bus.records import build, load_toml, to_builtin
 from deploy.config import RobotConfig, load_robot_config
 from sim_bridge.batch_env import TaskConfig
 
@@ -173,13 +172,7 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
     export_dir) or runner values (max_iterations), `num_envs` the task's, `task` (a mapping) any task values, and
     `symmetry` (a SymmetrySection) the file's [symmetry], all re-validated."""
     path = Path(path).resolve()
-    try:
-        with path.open("rb") as fh:
-            raw = tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such training config") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    raw = load_toml(path, "training config")
     if overrides.get("task"):   # a finetune's task values (robustify), over the file's; a sub-table
         task = raw.setdefault("task", {})  # ([task.rewards], [task.noise]) is merged key by key, not replaced
         for key, value in overrides["task"].items():

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tomllib
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,7 +28,7 @@ from tensordict import TensorDict
 from attacker.adversary import AdversaryNetwork
 from attacker.adversary_contract import AdversaryContract, load_adversary_contract
 from bus.errors import ConfigError, ContractError
-from bus.records import build
+from bus.records import build, load_toml
 from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
@@ -145,12 +144,7 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     run_dir, export_dir, num_envs. The file's optional [task] table replaces training-task values for the finetune
     (its commands, say); the push bound only through push_force_scale."""
     path = Path(path).resolve()
-    try:
-        raw = tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: no such robustify config") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    raw = load_toml(path, "robustify config")
     for key in ("adversary", "policy", "checkpoint", "run_dir", "export_dir"):
         if overrides.get(key) is not None:
             raw[key] = str(Path(overrides[key]).resolve())

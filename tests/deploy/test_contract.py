@@ -240,5 +240,5 @@ def test_negative_gain_for_one_joint_names_the_joint(tmp_path: Path) -> None:
 def test_unreadable_toml_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "policy.toml"
     path.write_text("[policy\n")
-    with pytest.raises(ContractError, match=r"policy.toml: cannot read the contract"):
+    with pytest.raises(ContractError, match=r"policy.toml: not valid TOML"):
         load_contract(path, A1, 0.02)

@@ -1,0 +1,108 @@
+"""No number in a config or contract file may be NaN or infinite: TOML writes both (`nan`, `inf`), and a range check
+written as a comparison lets a NaN through (a NaN stand pose, gain or damping reaching the motors; an infinite
+attack envelope). Each committed file of each kind, with each of its numbers in turn made `nan`, is refused at
+load with the key named; one `inf` too."""
+
+from __future__ import annotations
+
+import copy
+import math
+import shutil
+import tomllib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import tomli_w
+
+from attacker.adversary_contract import load_adversary_contract
+from bus.errors import LocokitError
+from deploy.config import load_robot_config, load_run_config
+from deploy.contract import load_contract
+from deploy.training.adversary_config import load_adversary_config
+from deploy.training.config import load_train_config
+from deploy.training.robustify import load_robustify_config
+
+ROOT = Path(__file__).resolve().parents[2]
+A1_JOINTS = load_robot_config(ROOT / "configs/robots/a1.toml").joint_names
+# keys whose value is a path relative to the file: made absolute, so the mutated copy can live in tmp_path
+_PATH_KEYS = {"robot", "train_config", "policy", "adversary", "checkpoint", "run_dir", "export_dir", "file"}
+
+FILES: dict[str, Callable[[Path], Any]] = {
+    "configs/robots/a1.toml": load_robot_config,
+    "configs/robots/anymal_c.toml": load_robot_config,
+    "configs/a1_sim.toml": load_run_config,
+    "configs/a1_hw.toml": load_run_config,
+    "configs/train/a1_flat.toml": load_train_config,
+    "configs/attack/a1_base_force.toml": load_adversary_config,
+    "configs/robustify/a1_flat_700_push.toml": load_robustify_config,
+    "configs/policies/a1_flat_700_push/policy.toml": lambda p: load_contract(p, A1_JOINTS, 0.02),
+    "configs/adversaries/a1_flat_700_base_force/adversary.toml": load_adversary_contract,
+}
+
+
+def _numbers(value: Any, path: tuple = ()) -> Iterator[tuple]:
+    """The path of every number (the first of each list of numbers)."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from _numbers(v, (*path, k))
+    elif isinstance(value, list):
+        if value and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in value):
+            yield (*path, 0)
+        else:
+            for i, v in enumerate(value):
+                yield from _numbers(v, (*path, i))
+    elif isinstance(value, (int, float)) and not isinstance(value, bool):
+        yield path
+
+
+def _absolute(value: Any, base: Path) -> Any:
+    if isinstance(value, dict):
+        return {k: (str((base / v).resolve()) if k in _PATH_KEYS and isinstance(v, str) and v else _absolute(v, base))
+                for k, v in value.items()}
+    if isinstance(value, list):
+        return [_absolute(v, base) for v in value]
+    return value
+
+
+def _with(doc: dict, path: tuple, number: float) -> dict:
+    doc = copy.deepcopy(doc)
+    at = doc
+    for k in path[:-1]:
+        at = at[k]
+    at[path[-1]] = number
+    return doc
+
+
+def _key(path: tuple) -> str:
+    return "".join(f"[{k}]" if isinstance(k, int) else f".{k}" for k in path).lstrip(".")
+
+
+@pytest.mark.parametrize("name", list(FILES))
+def test_every_number_of_a_committed_file_made_nan_is_refused_naming_its_key(name, tmp_path):
+    src = ROOT / name
+    doc = _absolute(tomllib.loads(src.read_text()), src.parent)
+    load = FILES[name]
+    (tmp_path / "ok.toml").write_text(tomli_w.dumps(doc))
+    load(tmp_path / "ok.toml")   # the copy itself loads: a refusal below is the number's
+    paths = list(_numbers(doc))
+    assert paths
+    for i, path in enumerate(paths):
+        for number in (math.nan, math.inf) if i == 0 else (math.nan,):
+            bad = tmp_path / "bad.toml"
+            bad.write_text(tomli_w.dumps(_with(doc, path, number)))
+            with pytest.raises(LocokitError, match="expected finite numbers") as refused:
+                load(bad)
+            assert _key(path) in str(refused.value), (path, str(refused.value))
+
+
+def test_a_contract_copy_is_refused_before_its_network_is_read(tmp_path):
+    # the policy's default pose made NaN in a whole export copy (network beside it): refused at the contract
+    export = tmp_path / "export"
+    shutil.copytree(ROOT / "configs/policies/a1_flat_700_push", export)
+    doc = tomllib.loads((export / "policy.toml").read_text())
+    text = tomli_w.dumps(_with(doc, next(p for p in _numbers(doc) if "default_joint_angles" in map(str, p)), math.nan))
+    (export / "policy.toml").write_text(text)
+    with pytest.raises(LocokitError, match=r"default_joint_angles.*expected finite numbers"):
+        load_contract(export / "policy.toml", A1_JOINTS, 0.02)
