@@ -7,12 +7,13 @@ per-foot arrays by the message's `foot_names`. Angles in rad, forces in N, torqu
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Annotated, Literal
 
 import numpy as np
 
-from bus.records import Shape
+from bus.records import Shape, require
 
 Vec3 = Annotated[np.ndarray, Shape(3)]
 Quat = Annotated[np.ndarray, Shape(4)]
@@ -122,6 +123,12 @@ class TwistCommand(Message):
     wz: float = field(metadata=_doc("yaw rate, rad/s"))
     source: str = field(default="", metadata=_doc("who sends it (console id, script name)"))
 
+    def __post_init__(self) -> None:
+        # JSON's null decodes to NaN (a sensor's missing value); as a command it means nothing, and walked on it
+        # would reach the policy: refused, so the daemon's inbox counts and drops it and keeps the last twist.
+        require(all(math.isfinite(v) for v in (self.vx, self.vy, self.wz)), "vx, vy, wz", "finite numbers",
+                (self.vx, self.vy, self.wz))
+
 
 @dataclass(frozen=True, slots=True)
 class ModeRequest(Message):
@@ -218,3 +225,8 @@ class Perturbation(Message):
     body: str = field(metadata=_doc("MuJoCo body name, e.g. trunk"))
     force: Vec3 = field(metadata=_doc("world frame, N"))
     torque: Vec3 = field(metadata=_doc("world frame, N·m"))
+
+    def __post_init__(self) -> None:
+        # a non-finite wrench would turn the simulation's state to NaN: dropped at the inbox instead
+        require(bool(np.all(np.isfinite(self.force)) and np.all(np.isfinite(self.torque))), "force, torque",
+                "finite numbers", (np.asarray(self.force).tolist(), np.asarray(self.torque).tolist()))

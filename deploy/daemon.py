@@ -159,6 +159,9 @@ class Daemon:
         self._apply_wrench = getattr(stack.bridge, "apply_wrench", None) if stack.publish_inputs else None
         self._perturbation_inbox = tr.subscribe(self._key["perturbation"], Perturbation, "all")
         self._attack_inbox = tr.subscribe(self._key["attack"], AttackFrame, "latest")
+        self._inboxes = {"twist": self._twist_inbox, "mode": self._mode_inbox, "operator": self._operator_inbox,
+                         "heartbeat": self._heartbeat_inbox, "perturbation": self._perturbation_inbox,
+                         "attack": self._attack_inbox}
         self._attack_heard = -math.inf
         self._attack_inbox.listener = lambda _: setattr(self, "_attack_heard", stack.clock.now())
         # Forces: an in-process sim bridge takes them here; `locokit sim` applies what `attack/applied` says;
@@ -186,6 +189,10 @@ class Daemon:
     @property
     def mode(self) -> str:
         return self.modes.mode
+
+    def malformed_messages(self) -> dict[str, int]:
+        """Per input topic, the payloads the daemon's inbox could not decode or refused (a NaN twist), and dropped."""
+        return {topic: inbox.malformed for topic, inbox in self._inboxes.items()}
 
     # -- the loop --------------------------------------------------------------------------
     def run(self, duration_s: float) -> dict[str, Any]:

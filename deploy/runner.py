@@ -100,6 +100,6 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
         log=str(log_path) if log_path else None, log_messages=recorder.messages if recorder else 0,
         log_write_s=recorder.record_s if recorder else 0.0,
         realtime_scheduling=realtime, attack=attack or "",
-        attack_envelope=dataclasses.asdict(daemon.envelope.counts),
+        attack_envelope=dataclasses.asdict(daemon.envelope.counts), malformed_messages=daemon.malformed_messages(),
     )
     return summary

@@ -82,6 +82,8 @@ def format_summary(s: dict) -> str:
         env = s["attack_envelope"]
         lines.append(f"  attack: {s['attack']}; the envelope clamped {env['clamped']} and rate-limited "
                      f"{env['rate_limited']} proposals")
+    if dropped := {k: n for k, n in s.get("malformed_messages", {}).items() if n}:
+        lines.append("  dropped malformed messages: " + ", ".join(f"{k} {n}" for k, n in dropped.items()))
     if s["log"]:
         lines.append(f"  log: {s['log']} ({s['log_messages']} messages)")
     return "\n".join(lines)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from bus import topics
-from bus.messages import Event, ModeRequest, SensorFrame
+from bus.messages import Event, ModeRequest, SensorFrame, TwistCommand
 from deploy.config import load_run_config
 from deploy.daemon import Daemon
 from deploy.stack import build_stack
@@ -153,3 +153,24 @@ def test_a_perturbation_on_the_bus_pushes_the_simulated_base(cfg):
     assert vy[150:165].max() > 0.05                # 25 N for 0.2 s pushes it sideways
     refused = [e for e in daemon.stats.events if e.kind == "refused"]
     assert refused and "no_such_body" in refused[0].detail and refused[0].rule == "perturbation"
+
+
+def test_a_malformed_or_nan_twist_is_counted_and_dropped_and_the_robot_walks_on(cfg):
+    # JSON's null decodes to NaN; as a twist it would reach the policy and the robot would damp on it
+    key = topics.key("a1", "twist")
+
+    def operator(daemon, stack, k):
+        if k == 110:   # stood up by now
+            stack.transport.publish(topics.key("a1", "mode"), ModeRequest(t=0.0, tick=k, mode="walk", source="test"))
+            stack.transport.publish(key, TwistCommand(t=0.0, tick=k, vx=0.3, vy=0.0, wz=0.0, source="test"))
+        if k == 130:
+            stack.transport.publish_payload(key, b'{"t": 0, "tick": 0, "vx": null, "vy": 0, "wz": 0}')
+            stack.transport.publish_payload(key, b"not json")
+            stack.transport.publish_payload(topics.key("a1", "perturbation"),
+                                            b'{"t": 0, "tick": 0, "body": "trunk", "force": [null, 0, 0], '
+                                            b'"torque": [0, 0, 0]}')
+
+    daemon, _ = _run(cfg, 4.0, before_tick=operator)
+    assert daemon.mode == "walk" and daemon.twist.tolist() == [0.3, 0.0, 0.0]
+    assert daemon.malformed_messages() == {"twist": 2, "mode": 0, "operator": 0, "heartbeat": 0, "perturbation": 1,
+                                           "attack": 0}
