@@ -24,7 +24,7 @@ import numpy as np
 from bus.errors import ConfigError
 from deploy.config import SIM_BRIDGES, RunConfig
 from deploy.daemon import POLICY_TRUTH_FIELDS
-from deploy.policy_eval import DaemonSession, _map, command_ranges
+from deploy.policy_eval import DaemonSession, _map, check_command
 from deploy.runner import make_attack
 from deploy.watchdog_eval import LEAD_S, shadow_watchdog
 
@@ -89,7 +89,7 @@ def run_campaign(cfg: RunConfig, spec: str, settings: CampaignSettings, *, optio
         raise ConfigError(f"--policy-truth: the {cfg.bridge.kind} bridge serves no ground truth (sim only)")
     make_attack(cfg, spec, options)            # a bad source or option is refused before any trial starts
     if settings.command is not None:
-        _check_command(cfg, settings.command)
+        check_command(cfg, settings.command, "--command")
     run_cfg = _with(cfg, settings.scale)
     if settings.command is None:
         rng = np.random.default_rng([settings.seed, 7])
@@ -115,16 +115,6 @@ def settle_jitter(settings: CampaignSettings) -> float:
             raise ConfigError(f"--settle-jitter: expected seconds >= 0, got {settings.settle_jitter_s}")
         return settings.settle_jitter_s
     return 0.0 if settings.command is None else 1.0
-
-
-def _check_command(cfg: RunConfig, command: tuple[float, float, float]) -> None:
-    """A fixed command the daemon would clamp is refused: the campaign would silently walk another one."""
-    ranges = command_ranges(cfg)
-    for key, value in zip(("lin_vel_x", "lin_vel_y", "ang_vel_z"), command, strict=True):
-        low, high = ranges[key]
-        if not low - 1e-9 <= value <= high + 1e-9:
-            raise ConfigError(f"--command {key} {value:g}: outside the policy's command range [{low:g}, {high:g}] "
-                              f"({cfg.policy_path})")
 
 
 def summarise(results: list[dict[str, Any]]) -> dict[str, Any]:

@@ -157,6 +157,17 @@ def command_ranges(cfg: RunConfig) -> dict[str, tuple[float, float]]:
     return dict(load_contract(cfg.policy_path, cfg.robot.joint_names, cfg.daemon.control_period_s).command_ranges)
 
 
+def check_command(cfg: RunConfig, command: Sequence[float], flag: str) -> None:
+    """A command from the command line that the daemon would clamp to the policy's command ranges is refused: the
+    run would silently walk another command than the one asked for."""
+    ranges = command_ranges(cfg)
+    for key, value in zip(("lin_vel_x", "lin_vel_y", "ang_vel_z"), command, strict=True):
+        low, high = ranges[key]
+        if not low - 1e-9 <= value <= high + 1e-9:
+            raise ConfigError(f"{flag} {key} {value:g}: outside the policy's command range [{low:g}, {high:g}] "
+                              f"({cfg.policy_path}); the daemon would clamp it")
+
+
 def push_forces(kind: str, rng: np.random.Generator, max_force_n: float, duration_s: float,
                 period_s: float) -> tuple[np.ndarray, float]:
     """(k, 3) horizontal forces of one trial and the time each is held."""

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from deploy.commands import add_config_argument, count, non_negative_float, output_file, twist, write_json
 from deploy.config import load_run_config
+from deploy.policy_eval import check_command
 from deploy.runner import run_daemon
 
 
@@ -38,7 +39,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=non_negative_float, default=20.0, help="seconds on the run's clock (default 20)")
     p.add_argument("--twist", type=twist, default=(0.0, 0.0, 0.0),
                    help="constant operator command VX,VY,WZ in m/s, m/s, rad/s (default 0,0,0); "
-                   "clamped to the policy's command ranges; a twist on the bus replaces it")
+                   "refused outside the policy's command ranges; a twist on the bus replaces it (clamped to them)")
     p.add_argument("--mode", choices=("idle", "stand", "walk"),
                    help="mode to reach at start-up (default: walk with a policy, else stand); walk stands first")
     p.add_argument("--seed", type=count, default=0, help="seed of the sim's noise (default 0)")
@@ -95,6 +96,8 @@ def main(argv: list[str]) -> int:
                           attack_scale=args.attack_scale)
     from attacker.sources import parse_options
 
+    if cfg.policy_path is not None:
+        check_command(cfg, args.twist, "--twist")
     summary = run_daemon(cfg, lockstep=args.lockstep, duration_s=args.duration, seed=args.seed, twist=args.twist,
                          mode=args.mode, log_path=args.log, attack=args.attack, attack_start_s=args.attack_start,
                          attack_options=parse_options(args.attack_set) if args.attack_set else None)

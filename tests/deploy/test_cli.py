@@ -127,3 +127,10 @@ def test_a_card_is_given_only_the_whole_suites_evaluation(extra, tmp_path, capsy
     assert main(["eval-policy", "--config", "configs/a1_sim.toml", "--card", str(card), *extra]) == 2
     assert "a card's evaluation is the whole suite" in capsys.readouterr().err
     assert card.read_text() == "# a card\n"
+
+
+def test_a_twist_outside_the_policys_command_ranges_is_refused_before_the_run(capsys):
+    from deploy.cli import main
+
+    assert main(["run", "--config", "configs/a1_sim.toml", "--lockstep", "--twist", "3,0,0"]) == 2
+    assert "--twist lin_vel_x 3: outside the policy's command range [-1, 1]" in capsys.readouterr().err
