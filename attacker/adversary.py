@@ -158,6 +158,10 @@ class LearnedAdversary:
         return observation_batch(c.terms, {k: np.asarray(v, dtype=float)[None] for k, v in values.items()},
                                  c.obs_clip)[0]
 
+    def check_joints(self, names: tuple[str, ...]) -> None:
+        """Refuse a robot that lacks one of the contract's joints (an adversary trained on another robot)."""
+        self._joints(names)
+
     def _joints(self, names: tuple[str, ...]) -> np.ndarray:
         """Positions of the contract's joints in the observation's order, worked out once per order."""
         if names not in self._perm:

@@ -98,9 +98,11 @@ def adversary_spec(spec: str) -> str | None:
     return str(contract)
 
 
-def make_source(spec: str, limits: EnvelopeConfig, *, period_s: float, **options: Any) -> AttackSource:
+def make_source(spec: str, limits: EnvelopeConfig, *, period_s: float, joint_names: Sequence[str] | None = None,
+                **options: Any) -> AttackSource:
     """Build the source named `spec` (or the learned adversary whose file `spec` is), sized by `limits`,
-    proposing every `period_s` s."""
+    proposing every `period_s` s. With the robot's `joint_names`, a source made for another robot (a learned
+    adversary's contract naming joints the robot lacks) is refused here, before the robot moves."""
     if (contract := adversary_spec(spec)) is not None:
         if "contract" in options:
             raise ConfigError(f"attack {spec!r}: the adversary is named by the path; drop the contract option")
@@ -112,9 +114,12 @@ def make_source(spec: str, limits: EnvelopeConfig, *, period_s: float, **options
     if not (math.isfinite(period_s) and period_s > 0):
         raise ConfigError(f"attack source {spec!r}: period_s: expected > 0 s, got {period_s}")
     try:
-        return cls(limits, period_s=period_s, **options)
+        source = cls(limits, period_s=period_s, **options)
     except ValueError as exc:  # option values; a ContractError (learned) passes through as it is
         raise ConfigError(f"attack source {spec!r}: {exc}") from None
+    if joint_names is not None and hasattr(source, "check_joints"):
+        source.check_joints(tuple(joint_names))
+    return source
 
 
 def as_float(value: Any, name: str) -> float:

@@ -31,7 +31,8 @@ def run_attack(cfg: RunConfig, source: str, *, seed: int = 0, rate_hz: float | N
 
         torch.set_num_threads(1)   # one small network at a few Hz: a thread pool would only steal the daemon's core
     # sized by this process's copy of the robot's [attack] table; the daemon enforces its own
-    src = make_source(source, cfg.robot.attack, period_s=1.0 / rate_hz, **dict(options or {}))
+    src = make_source(source, cfg.robot.attack, period_s=1.0 / rate_hz, joint_names=cfg.robot.joint_names,
+                      **dict(options or {}))
     transport = ZenohTransport(cfg.bus.console)
     try:
         return run_attack_loop(src, transport, WallClock(spin_s=0.0), robot_id=cfg.robot_id, rate_hz=rate_hz,

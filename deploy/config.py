@@ -56,6 +56,12 @@ class SimSection:
     command_timeout_s: float = 0.1
     timeout_damping_kd: float = 2.0
 
+    def __post_init__(self) -> None:
+        # checked at load by the simulator's own rules, not first when a bridge is built (a traceback then)
+        SimConfig(initial_joint_angles={}, imu_noise=self.imu_noise, joint_pos_noise_std=self.joint_pos_noise_std,
+                  joint_vel_noise_std=self.joint_vel_noise_std, command_timeout_s=self.command_timeout_s,
+                  timeout_damping_kd=self.timeout_damping_kd)
+
 
 @dataclass(frozen=True, slots=True)
 class MirrorConfig:
@@ -97,6 +103,8 @@ class RobotConfig:
             raise ValueError(f"default_joint_angles: missing {missing}, not robot joints {extra}")
         if tuple(self.foot_names) != tuple(self.model.foot_links):
             raise ValueError(f"foot_names {list(self.foot_names)} must equal model.foot_links")
+        if len(set(self.foot_names)) != len(self.foot_names):
+            raise ValueError(f"foot_names: duplicates in {list(self.foot_names)}")
         if not self.max_push_force_n >= 0:
             raise ValueError(f"max_push_force_n: expected >= 0 N, got {self.max_push_force_n}")
         if not 0 < self.fall_tilt_deg < 180:
@@ -224,12 +232,26 @@ SIM_BRIDGES = ("mujoco",)   # bridge kinds with no real robot behind them
 
 
 def _check_can(run: _RunFile, robot: RobotConfig, path: Path) -> None:
-    """A CAN bridge has a robot behind it: its [can] section must fit the URDF, and it has no ground truth."""
+    """A CAN bridge has a robot behind it: it needs a [can] section and has no ground truth."""
     if run.can is None:
         raise ConfigError(f"{path}: [bridge] kind = \"can\" needs a [can] section (buses, motors; docs/hardware.md)")
     if run.daemon.estimator == "truth":
         raise ConfigError(f'{path} [daemon] estimator: expected "ekf" with the can bridge (a robot has no ground '
                           f'truth), got "truth"')
+    can, period = run.can, run.daemon.control_period_s
+    # [can]'s own bounds (0.01 s) are half the 50 Hz tick; a faster tick scales them, as the poll and its replies
+    # must fit in it. The motors' own timeout must outlast a tick, or they go limp between the daemon's commands.
+    for name in ("reply_timeout_s", "poll_lead_s"):
+        if not getattr(can, name) <= period / 2:
+            raise ConfigError(f"{path} [can] {name}: expected at most half the control period ({period / 2:g} s), "
+                              f"got {getattr(can, name):g} s")
+    if not can.firmware_timeout_s > period:
+        raise ConfigError(f"{path} [can] firmware_timeout_s: expected longer than the control period ({period:g} s), "
+                          f"got {can.firmware_timeout_s:g} s")
+
+
+def _check_can_fits(run: _RunFile, robot: RobotConfig, path: Path) -> None:
+    """A [can] section must fit the robot's URDF, whichever bridge runs (`locokit emulate-can` reads it too)."""
     from estimator.kinematics import urdf_joint_limits
     from sim_bridge.model import urdf_path
 
@@ -257,6 +279,10 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
         raise ConfigError(f"{path}: watchdog off is for simulation only; the {run.bridge.kind} bridge refuses it")
     robot_file = (path.parent / run.robot).resolve()
     robot = load_robot_config(robot_file)
+    period, dt = run.daemon.control_period_s, robot.model.physics_dt_s
+    if not (period >= dt and abs(period / dt - round(period / dt)) < 1e-6):
+        raise ConfigError(f"{path} [daemon] control_period_s: expected a whole number (>= 1) of the robot's physics "
+                          f"steps ({robot_file} model.physics_dt_s = {dt:g} s), got {period:g} s")
     if attack_scale is not None:
         if not attack_scale >= 0:
             raise ConfigError(f"--attack-scale: expected >= 0, got {attack_scale}")
@@ -269,6 +295,8 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
             raise ConfigError(f"--attack-scale: {exc}") from None
     if run.bridge.kind == "can":
         _check_can(run, robot, path)
+    if run.can is not None:
+        _check_can_fits(run, robot, path)
     cfg = RunConfig(path=path, robot_file=robot_file, robot_id=run.robot_id, robot=robot,
                     daemon=run.daemon, bridge=run.bridge, bus=run.bus, can=run.can)
     if cfg.policy_path is not None and not cfg.policy_path.is_file():

@@ -46,7 +46,8 @@ def make_attack(cfg: RunConfig, spec: str, options: dict[str, str] | None = None
     from attacker.sources import make_source
     from deploy.config import SIM_BRIDGES
 
-    source = make_source(spec, cfg.robot.attack, period_s=cfg.daemon.control_period_s, **(options or {}))
+    source = make_source(spec, cfg.robot.attack, period_s=cfg.daemon.control_period_s,
+                         joint_names=cfg.robot.joint_names, **(options or {}))
     if "perturbation" in source.spaces and cfg.bridge.kind not in SIM_BRIDGES:
         raise ConfigError(f"--attack {spec}: a perturbation attack (forces on the robot) exists only in simulation; "
                           f"the {cfg.bridge.kind} bridge refuses it")

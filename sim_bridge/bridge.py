@@ -35,8 +35,11 @@ class SimConfig:
     def __post_init__(self) -> None:
         if not self.command_timeout_s > 0:
             raise ValueError(f"command_timeout_s: expected > 0, got {self.command_timeout_s}")
-        if self.timeout_damping_kd < 0:
+        if not self.timeout_damping_kd >= 0:
             raise ValueError(f"timeout_damping_kd: expected >= 0, got {self.timeout_damping_kd}")
+        for name in ("joint_pos_noise_std", "joint_vel_noise_std"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: expected a standard deviation >= 0, got {getattr(self, name)}")
 
 
 class MujocoBridge:

@@ -134,3 +134,14 @@ def test_a_twist_outside_the_policys_command_ranges_is_refused_before_the_run(ca
 
     assert main(["run", "--config", "configs/a1_sim.toml", "--lockstep", "--twist", "3,0,0"]) == 2
     assert "--twist lin_vel_x 3: outside the policy's command range [-1, 1]" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [["run", "--lockstep", "--duration", "1"], ["campaign", "--trials", "1"]])
+def test_a_learned_adversary_of_another_robot_is_refused_before_the_robot_moves(command, capsys):
+    # it used to fail only at its first proposal: the tick faulted, the robot damped and fell, and the exit was 0
+    from deploy.cli import main
+
+    adversary = "configs/adversaries/anymal_c_flat_700_base_force/adversary.toml"
+    assert main([command[0], "--config", "configs/a1_sim.toml", "--attack", adversary, *command[1:]]) == 2
+    err = capsys.readouterr().err
+    assert "ContractError" in err and "[adversary] joint_names" in err and "are not joints of the robot" in err

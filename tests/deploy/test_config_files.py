@@ -106,3 +106,41 @@ def test_a_contract_copy_is_refused_before_its_network_is_read(tmp_path):
     (export / "policy.toml").write_text(text)
     with pytest.raises(LocokitError, match=r"default_joint_angles.*expected finite numbers"):
         load_contract(export / "policy.toml", A1_JOINTS, 0.02)
+
+
+def _mutated(tmp_path: Path, name: str, edit: Callable[[dict], None]) -> Path:
+    src = ROOT / name
+    doc = _absolute(tomllib.loads(src.read_text()), src.parent)
+    edit(doc)
+    out = tmp_path / Path(name).name
+    out.write_text(tomli_w.dumps(doc))
+    return out
+
+
+def _feet_twice(doc: dict) -> None:
+    doc["foot_names"][1] = doc["foot_names"][0]
+    doc["model"]["foot_links"][1] = doc["model"]["foot_links"][0]
+
+
+def _no_motor_sim_bridge(doc: dict) -> None:
+    doc["bridge"]["kind"] = "mujoco"
+    del doc["can"]["motors"]["RL_calf_joint"]
+
+
+# Wrong values that loaded and then crashed a run, failed every tick, or ran a robot that was not the one configured
+# (found by fuzzing the committed files, 2026-12-25): each is refused at load now, naming the key.
+@pytest.mark.parametrize("name, edit, message", [
+    ("configs/robots/a1.toml", lambda d: d["sim"].update(command_timeout_s=0.0), "command_timeout_s: expected > 0"),
+    ("configs/robots/a1.toml", lambda d: d["sim"].update(timeout_damping_kd=-2.0), "timeout_damping_kd"),
+    ("configs/robots/a1.toml", lambda d: d["sim"].update(joint_pos_noise_std=-0.1), "joint_pos_noise_std"),
+    ("configs/robots/a1.toml", _feet_twice, "foot_names: duplicates"),
+    ("configs/a1_sim.toml", lambda d: d["daemon"].update(control_period_s=0.0123), "whole number"),
+    ("configs/a1_sim.toml", lambda d: d["daemon"].update(control_period_s=0.002), "whole number"),
+    ("configs/a1_hw.toml", lambda d: d["can"].update(firmware_timeout_s=0.001), "firmware_timeout_s"),
+    ("configs/a1_hw.toml", lambda d: d["daemon"].update(control_period_s=0.01), "reply_timeout_s: expected at most"),
+    ("configs/a1_hw.toml", _no_motor_sim_bridge, "RL_calf_joint"),
+])
+def test_a_config_the_run_could_not_honour_is_refused_at_load(name, edit, message, tmp_path):
+    path = _mutated(tmp_path, name, edit)
+    with pytest.raises(LocokitError, match=message):
+        FILES[name](path)
