@@ -213,6 +213,23 @@ class OnnxPolicy:
 RUNNERS: Mapping[str, Callable[[PolicyContract], Policy]] = {"torchscript": TorchScriptPolicy, "onnx": OnnxPolicy}
 
 
+def verified_torchscript(contract: PolicyContract, robot_joint_names: Sequence[str]):
+    """The contract's TorchScript module as saved, for batched use outside the daemon (the push screen, adversary
+    training, robustify), after the daemon's own checks of it: it loads, takes the observation and reproduces the
+    golden pair. The batch environment runs the robot's joint order, so the contract's must be the same."""
+    import torch
+
+    if contract.format != "torchscript":
+        raise ContractError(f"{contract.path}: expected a TorchScript policy's contract, got {contract.format}")
+    if tuple(contract.joint_names) != tuple(robot_joint_names):
+        raise ContractError(f"{contract.path} [policy] joint_names: the batch environment runs the robot's joint order "
+                            f"{list(robot_joint_names)}; the contract's is {list(contract.joint_names)}")
+    TorchScriptPolicy(contract)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r".*torch\.jit\.load.*", category=DeprecationWarning)
+        return torch.jit.load(str(contract.policy_file), map_location="cpu").eval()
+
+
 def load_policy(contract_path: Path, robot_joint_names: Sequence[str], control_period_s: float) -> Policy:
     """Load the contract at `contract_path`, then its policy file, verified against both; freshly reset."""
     contract = load_contract(contract_path, robot_joint_names, control_period_s)

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 
 import numpy as np
 import torch
@@ -28,10 +27,10 @@ from sim_bridge.batch_env import BatchEnv, TaskConfig
 
 
 def load_frozen_policy(cfg: AdversaryTrainConfig) -> torch.jit.ScriptModule:
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=DeprecationWarning)
-        module = torch.jit.load(str(cfg.policy_contract.policy_file), map_location="cpu")
-    return module.eval()
+    """The attacked policy, checked as the daemon checks it; the environment runs its contract's joint order."""
+    from deploy.policy import verified_torchscript
+
+    return verified_torchscript(cfg.policy_contract, cfg.policy_contract.joint_names)
 
 
 class AdversaryEnv(VecEnv):

@@ -27,7 +27,7 @@ from tqdm import tqdm
 from bus.errors import ConfigError
 from deploy.training.adversary_config import AdversaryTrainConfig
 from deploy.training.adversary_env import AdversaryEnv
-from deploy.training.trainer import prepare_run_dir, resume_run, rng_state
+from deploy.training.trainer import load_checkpoint, prepare_run_dir, resume_run, rng_state
 from deploy.training.versions import library_versions
 
 
@@ -93,7 +93,7 @@ def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, pr
     run_dir, log_path = cfg.run_dir, cfg.run_dir / "progress.jsonl"
     start_it, samples0, wall0, versions = 0, 0, 0.0, library_versions()
     if resume is not None:
-        start_it, samples0, wall0, versions = resume_run(runner, env, resume, cfg.name)
+        start_it, samples0, wall0, versions = resume_run(runner, env, resume, cfg.name, cfg.robot.name)
     elif cfg.runner.init_at_random_ep_len:
         env.episode_length_buf = torch.from_numpy(env.env.rng.integers(0, env.max_episode_length, env.num_envs))
     total_it = cfg.runner.max_iterations
@@ -113,7 +113,8 @@ def train_adversary(cfg: AdversaryTrainConfig, *, resume: Path | None = None, pr
         path = run_dir / f"model_{it}.pt"
         runner.current_learning_iteration = it
         runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
-                                      "config_name": cfg.name, "rng": rng_state(env), "versions": versions})
+                                      "config_name": cfg.name, "robot": cfg.robot.name, "rng": rng_state(env),
+                                      "versions": versions})
         return path
 
     try:
@@ -177,7 +178,7 @@ def load_adversary_actor(cfg: AdversaryTrainConfig, checkpoint: Path) -> torch.n
         raise ConfigError(f"checkpoint: no such file {checkpoint}")
     env = AdversaryEnv(cfg, num_envs=1)
     runner, _ = make_runner(cfg, env)
-    runner.load(str(checkpoint), load_cfg={"actor": True})
+    load_checkpoint(runner, checkpoint, cfg.robot.name, actor=True)
     return runner.alg.get_policy().as_jit().eval()
 
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -206,6 +205,6 @@ def load_screen_policy(cfg: TrainConfig, contract_path: Path) -> tuple[Policy, d
     if not (np.allclose(c.kp, t.kp) and np.allclose(c.kd, t.kd) and np.isclose(c.action_scale, t.action_scale)):
         raise ContractError(f"{contract_path}: kp {c.kp.tolist()}, kd {c.kd.tolist()}, action_scale {c.action_scale} "
                             f"are not {cfg.path.name}'s task (kp {t.kp}, kd {t.kd}, action_scale {t.action_scale})")
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=DeprecationWarning)
-        return torch.jit.load(str(c.policy_file), map_location="cpu").eval(), dict(c.command_ranges)
+    from deploy.policy import verified_torchscript
+
+    return verified_torchscript(c, r.joint_names), dict(c.command_ranges)

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -241,14 +240,14 @@ def warm_start_from_export(cfg: RobustifyConfig):
     critic's normaliser from the actor's (both read the same observation). With a checkpoint: all of it."""
     def load(runner: OnPolicyRunner) -> None:
         if cfg.checkpoint is not None:
-            runner.load(str(cfg.checkpoint), load_cfg={"actor": True, "critic": True, "optimizer": False})
+            from deploy.training.trainer import load_checkpoint
+
+            load_checkpoint(runner, cfg.checkpoint, cfg.train.robot.name, actor=True, critic=True, optimizer=False)
         else:
+            from deploy.policy import verified_torchscript
+
             contract = cfg.policy_contract
-            if contract.format != "torchscript":
-                raise ConfigError(f"{cfg.path} policy: expected a TorchScript policy's contract, got {contract.format}")
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", category=DeprecationWarning)
-                exported = torch.jit.load(str(contract.policy_file), map_location="cpu").state_dict()
+            exported = verified_torchscript(contract, cfg.train.robot.joint_names).state_dict()
             actor = runner.alg.actor
             own = actor.state_dict()
             missing = [k for k in exported if k not in own or own[k].shape != exported[k].shape]

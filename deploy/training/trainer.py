@@ -141,7 +141,7 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
 
     start_it, samples0, wall0, versions = 0, 0, 0.0, library_versions()
     if resume is not None:
-        start_it, samples0, wall0, versions = resume_run(runner, env, resume, cfg.name)
+        start_it, samples0, wall0, versions = resume_run(runner, env, resume, cfg.name, cfg.robot.name)
     elif cfg.runner.init_at_random_ep_len:
         env.env.episode_length[:] = env.env.rng.integers(0, env.max_episode_length, env.num_envs)
     total_it = cfg.runner.max_iterations
@@ -162,7 +162,8 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
         path = run_dir / f"model_{it}.pt"
         runner.current_learning_iteration = it
         runner.save(str(path), infos={"iteration": it, "samples": samples, "wall_time_s": wall,
-                                      "config_name": cfg.name, "rng": rng_state(env), "versions": versions,
+                                      "config_name": cfg.name, "robot": cfg.robot.name, "rng": rng_state(env),
+                                      "versions": versions,
                                       **(infos or {})})
         return path
 
@@ -213,13 +214,37 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
                        samples=samples, wall_time_s=wall, last=line)
 
 
-def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str) -> tuple[int, int, float, dict[str, str]]:
+def load_checkpoint(runner: OnPolicyRunner, checkpoint: Path, robot: str, **load_cfg: bool) -> dict[str, Any]:
+    """rsl_rl's `runner.load` of a checkpoint into this config's networks, refused as a ConfigError: a file that is not
+    a checkpoint (torch's errors for a truncated file, random bytes or a TorchScript export vary), one whose networks
+    do not fit, one trained on another robot (checkpoints name it since 2026-12-25), or one with non-finite weights.
+    Returns the checkpoint's infos."""
+    if not Path(checkpoint).is_file():
+        raise ConfigError(f"checkpoint: no such file {checkpoint}")
+    try:
+        infos = runner.load(str(checkpoint), load_cfg=load_cfg or None)
+    except Exception as exc:
+        raise ConfigError(f"{checkpoint}: not a training checkpoint of this config's networks "
+                          f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})") from None
+    if not isinstance(infos, dict):
+        raise ConfigError(f"{checkpoint}: not a locokit training checkpoint (its infos are {type(infos).__name__})")
+    if infos.get("robot") not in (None, robot):
+        raise ConfigError(f"{checkpoint}: a checkpoint of the {infos['robot']} robot, not of {robot}")
+    nets = {"actor": runner.alg.actor, "critic": runner.alg.critic}
+    if bad := [f"{n}.{k}" for n, net in nets.items() for k, v in net.state_dict().items()
+               if v.is_floating_point() and not bool(torch.isfinite(v).all())]:
+        raise ConfigError(f"{checkpoint}: non-finite weights in {bad[:4]}")
+    return infos
+
+
+def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str,
+               robot: str) -> tuple[int, int, float, dict[str, str]]:
     """`--resume`: the checkpoint's networks, optimiser and generators into `runner` and `env` (whose `.env` is
     the batch environment); returns the first iteration to run, the samples and wall time so far, and the library
     versions to save (`resumed_versions`)."""
     if not Path(resume).is_file():
         raise ConfigError(f"--resume: no such checkpoint {resume}")
-    infos = runner.load(str(resume)) or {}
+    infos = load_checkpoint(runner, resume, robot)
     if infos.get("config_name") not in (None, name):
         raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {name!r}")
     _restore_rng(env, infos.get("rng"))
@@ -270,7 +295,7 @@ def load_actor(cfg: TrainConfig, checkpoint: Path) -> torch.nn.Module:
     small = _replace_num_envs(cfg, 1)
     env = make_env(small)
     runner, _ = make_runner(small, env)
-    runner.load(str(checkpoint), load_cfg={"actor": True})
+    load_checkpoint(runner, checkpoint, cfg.robot.name, actor=True)
     return runner.alg.get_policy().as_jit().eval()
 
 

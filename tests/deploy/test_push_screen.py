@@ -3,11 +3,15 @@ the screen ranks first."""
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
+import shutil
+import tomllib
 from pathlib import Path
 
 import pytest
+import tomli_w
 import torch
 
 from bus.errors import ConfigError, ContractError
@@ -57,6 +61,22 @@ def test_bad_screens_and_policies_are_refused(tmp_path):
         load_screen_policy(_a1(), Path("configs/policies/anymal_c_flat/policy.toml"))
     with pytest.raises(SystemExit):
         cli.main(["--config", str(A1_TRAIN)])         # neither --policy nor --checkpoint
+    # checked as the daemon checks a policy: a golden pair the network does not reproduce, and (the batch env runs
+    # the robot's joint order) a contract listing the joints in another order, both screened in silence before
+    export = tmp_path / "export"
+    shutil.copytree(A1_POLICY.parent, export)
+    doc = tomllib.loads((export / "policy.toml").read_text())
+    golden = copy.deepcopy(doc)
+    golden["golden"]["action"][0] += 1.0
+    (export / "golden.toml").write_text(tomli_w.dumps(golden))
+    with pytest.raises(ContractError, match=r"\[golden\]: act\(obs\) must reproduce"):
+        load_screen_policy(_a1(), export / "golden.toml")
+    swapped = copy.deepcopy(doc)
+    names = swapped["policy"]["joint_names"]
+    names[0:3], names[3:6] = names[3:6], names[0:3]   # the front legs' joints listed the other way round
+    (export / "swapped.toml").write_text(tomli_w.dumps(swapped))
+    with pytest.raises(ContractError, match="runs the robot's joint order"):
+        load_screen_policy(_a1(), export / "swapped.toml")
 
 
 def _broken(checkpoint: Path, out: Path) -> Path:

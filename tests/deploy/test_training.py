@@ -191,3 +191,37 @@ def test_ctrl_c_keeps_a_checkpoint_of_the_last_finished_iteration(tmp_path: Path
         train(smoke_config(tmp_path, iterations=15), progress=False, echo=echo)
     assert torch.load(tmp_path / "model_10.pt", weights_only=False)["infos"]["iteration"] == 10
     assert "--resume" in said[-1] and "model_10.pt" in said[-1]
+
+
+def _checkpoint_like(trained: Path, tmp_path: Path, edit) -> Path:
+    d = torch.load(trained / "model_14.pt", weights_only=False, map_location="cpu")
+    edit(d)
+    path = tmp_path / "model_14.pt"
+    torch.save(d, path)
+    return path
+
+
+def test_a_checkpoint_names_its_robot_and_is_refused_for_another_or_with_bad_weights(trained: Path,
+                                                                                   tmp_path: Path) -> None:
+    cfg = smoke_config(trained)
+    assert checkpoint_infos(trained / "model_14.pt")["robot"] == "a1"
+    other = _checkpoint_like(trained, tmp_path, lambda d: d["infos"].update(robot="anymal_c"))
+    with pytest.raises(ConfigError, match="a checkpoint of the anymal_c robot, not of a1"):
+        load_actor(cfg, other)   # the same network shapes: it used to export as the A1's policy in silence
+    nan = _checkpoint_like(trained, tmp_path, lambda d: next(iter(d["actor_state_dict"].values())).fill_(np.nan))
+    with pytest.raises(ConfigError, match="non-finite weights"):
+        load_actor(cfg, nan)
+
+
+@pytest.mark.parametrize("content", [b"", b"\x00garbage", None])
+def test_a_file_that_is_not_a_checkpoint_is_refused_as_a_config_error(trained: Path, tmp_path: Path, content) -> None:
+    path = tmp_path / "model_1.pt"
+    if content is None:   # a TorchScript export in place of a checkpoint
+        path.write_bytes((trained / "export" / "policy.pt").read_bytes() if (trained / "export" / "policy.pt").exists()
+                         else b"PK\x03\x04")
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ConfigError, match="not a training checkpoint of this config's networks"):
+        load_actor(smoke_config(trained), path)
+    with pytest.raises(ConfigError, match="not a training checkpoint of this config's networks"):
+        train(smoke_config(tmp_path / "run", iterations=20), resume=path, progress=False)
