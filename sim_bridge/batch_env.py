@@ -120,7 +120,16 @@ class TaskConfig:
                   "zero_command_below": self.zero_command_below >= 0,
                   "tracking_sigma": self.tracking_sigma > 0, "feet_air_time_max_s": self.feet_air_time_max_s >= 0,
                   "soft_dof_pos_limit": 0 < self.soft_dof_pos_limit <= 1,
-                  "max_push_force_n": self.max_push_force_n >= 0, "fall_tilt_deg": 0 <= self.fall_tilt_deg < 180}
+                  "max_push_force_n": self.max_push_force_n >= 0, "fall_tilt_deg": 0 <= self.fall_tilt_deg < 180,
+                  # the PD, clips and scales the policy is trained with; ranges the generator draws from
+                  "kp": self.kp >= 0, "kd": self.kd >= 0, "action_scale": self.action_scale > 0,
+                  "clip_actions": self.clip_actions > 0, "clip_obs": self.clip_obs > 0,
+                  "lin_vel_x": self.lin_vel_x[0] <= self.lin_vel_x[1],
+                  "lin_vel_y": self.lin_vel_y[0] <= self.lin_vel_y[1],
+                  "ang_vel_z": self.ang_vel_z[0] <= self.ang_vel_z[1],
+                  "friction_range": 0 < self.friction_range[0] <= self.friction_range[1],
+                  "added_mass_range": self.added_mass_range[0] <= self.added_mass_range[1],
+                  "max_push_vel_xy": self.max_push_vel_xy >= 0, "reset_base_vel": self.reset_base_vel >= 0}
         if bad := [k for k, ok in checks.items() if not ok]:
             raise ValueError(f"TaskConfig: out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
 

@@ -68,6 +68,11 @@ def test_the_committed_configs_load_with_the_robots_push_bounds() -> None:
     (lambda t: t.replace("num_envs = 1024", "num_envs = 0"), "num_envs=0"),
     (lambda t: t.replace("clip_param = 0.2", "clip_param = 0.2\nclip = 1"), "unknown key(s) ['clip']"),
     (lambda t: t.replace('activation = "elu"', 'activation = "elo"', 1), "expected one of"),
+    # loaded until 2026-12-25: a reversed range crashed the environment's build, the others trained on nonsense
+    (lambda t: t.replace("lin_vel_x = [-1.0, 1.0]", "lin_vel_x = [1.0, -1.0]"), "lin_vel_x=(1.0, -1.0)"),
+    (lambda t: t.replace("kp = 20.0", "kp = -20.0"), "kp=-20.0"),
+    (lambda t: t.replace("friction_range = [0.5, 1.25]", "friction_range = [-1.0, 0.5]"), "friction_range="),
+    (lambda t: t.replace("clip_obs = 100.0", "clip_obs = 0.0"), "clip_obs=0.0"),
 ])
 def test_a_bad_training_config_is_refused_naming_the_key(tmp_path: Path, edit, message: str) -> None:
     bad = tmp_path / "train" / "bad.toml"
