@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
+from bus.errors import ConfigError
 from deploy.commands import count, output_file, positive_int, write_json
 from deploy.training.adversary_config import load_adversary_config
 
@@ -26,6 +28,26 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_fits(contract: Any, cfg: Any, path: Path) -> None:
+    """The batch environment runs the config's outputs, rate, joints and observation terms, not the contract's: a
+    contract that differs would be fed another observation, at another rate, than it was trained on."""
+    import numpy as np
+
+    def terms(ts: Any) -> list[tuple]:
+        return [(t.name, t.size, np.asarray(t.scale).tolist(), np.asarray(t.offset).tolist()) for t in ts]
+
+    differ = [name for name, a, b in (
+        ("outputs", list(contract.outputs), list(cfg.adversary.outputs)),
+        ("rate_hz", contract.rate_hz, cfg.adversary.rate_hz),
+        ("observation terms", terms(contract.terms), terms(cfg.terms)),
+        ("observation clip", contract.obs_clip, cfg.obs_clip),
+        ("joint_names", list(contract.joint_names), list(cfg.policy_contract.joint_names) if contract.joint_names
+         else [])) if a != b]
+    if differ:
+        raise ConfigError(f"--adversary {path}: {', '.join(differ)} differ from {cfg.path.name}'s, whose batch "
+                          f"environment it would run in (evaluate an adversary with the config it was trained with)")
+
+
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     cfg = load_adversary_config(args.config, policy=args.policy)
@@ -39,11 +61,7 @@ def main(argv: list[str]) -> int:
     actor = None
     if args.adversary is not None:
         contract = load_adversary_contract(args.adversary)
-        if tuple(contract.outputs) != tuple(cfg.adversary.outputs):
-            from bus.errors import ConfigError
-
-            raise ConfigError(f"--adversary {args.adversary}: its outputs {list(contract.outputs)} are not the "
-                              f"config's {list(cfg.adversary.outputs)}")
+        _check_fits(contract, cfg, args.adversary)
         actor = AdversaryNetwork(contract).module
     result = evaluate_in_batch(cfg, actor, num_envs=args.envs, seed=args.seed)
     result = {"adversary": str(args.adversary) if args.adversary else None, "policy": str(cfg.policy_contract.path),

@@ -145,3 +145,22 @@ def test_a_learned_adversary_of_another_robot_is_refused_before_the_robot_moves(
     assert main([command[0], "--config", "configs/a1_sim.toml", "--attack", adversary, *command[1:]]) == 2
     err = capsys.readouterr().err
     assert "ContractError" in err and "[adversary] joint_names" in err and "are not joints of the robot" in err
+
+
+def test_eval_adversary_refuses_a_contract_unlike_its_config(tmp_path, capsys):
+    # the batch env runs the config's rate and observation, not the contract's: figures of another adversary
+    import shutil
+    import tomllib
+
+    import tomli_w
+
+    from deploy.cli import main
+
+    adv = tmp_path / "adv"
+    shutil.copytree("configs/adversaries/a1_flat_700_base_force", adv)
+    doc = tomllib.loads((adv / "adversary.toml").read_text())
+    doc["adversary"]["rate_hz"] = 5.0
+    (adv / "slow.toml").write_text(tomli_w.dumps(doc))
+    assert main(["eval-adversary", "--config", "configs/attack/a1_flat_700_base_force.toml", "--adversary",
+                 str(adv / "slow.toml"), "--envs", "2"]) == 2
+    assert "rate_hz differ from a1_flat_700_base_force.toml's" in capsys.readouterr().err
