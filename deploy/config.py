@@ -16,7 +16,7 @@ import numpy as np
 
 from attacker.envelope import EnvelopeConfig
 from bus.errors import ConfigError
-from bus.records import build, load_toml
+from bus.records import build, load_toml, require
 from bus.zenoh_transport import ZenohConfig
 from deploy.watchdog import WatchdogConfig
 from estimator.leg_odometry import EstimatorConfig
@@ -211,6 +211,11 @@ class _RunFile:
     bus: BusConfig = field(default_factory=BusConfig)
     can: CanConfig | None = None
 
+    def __post_init__(self) -> None:
+        # checked here, with the file named, rather than first when a bus key is made from it
+        require(bool(self.robot_id) and "/" not in self.robot_id and "*" not in self.robot_id, "robot_id",
+                "a non-empty name without '/' or '*' (bus keys are locokit/<robot_id>/<topic>)", self.robot_id)
+
 
 def _plain(value: Any) -> Any:
     if isinstance(value, dict):
@@ -300,5 +305,6 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
     cfg = RunConfig(path=path, robot_file=robot_file, robot_id=run.robot_id, robot=robot,
                     daemon=run.daemon, bridge=run.bridge, bus=run.bus, can=run.can)
     if cfg.policy_path is not None and not cfg.policy_path.is_file():
-        raise ConfigError(f"{path} [daemon] policy: no such contract file {cfg.policy_path}")
+        where = "--policy" if policy is not None else f"{path} [daemon] policy"
+        raise ConfigError(f"{where}: no such contract file {cfg.policy_path}")
     return cfg

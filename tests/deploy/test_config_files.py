@@ -139,6 +139,7 @@ def _no_motor_sim_bridge(doc: dict) -> None:
     ("configs/a1_hw.toml", lambda d: d["can"].update(firmware_timeout_s=0.001), "firmware_timeout_s"),
     ("configs/a1_hw.toml", lambda d: d["daemon"].update(control_period_s=0.01), "reply_timeout_s: expected at most"),
     ("configs/a1_hw.toml", _no_motor_sim_bridge, "RL_calf_joint"),
+    ("configs/a1_sim.toml", lambda d: d.update(robot_id=""), r"a1_sim.toml: robot_id: expected a non-empty name"),
 ])
 def test_a_config_the_run_could_not_honour_is_refused_at_load(name, edit, message, tmp_path):
     path = _mutated(tmp_path, name, edit)
