@@ -218,9 +218,7 @@ def load_checkpoint(runner: OnPolicyRunner, checkpoint: Path, robot: str, **load
     """rsl_rl's `runner.load` of a checkpoint into this config's networks, refused as a ConfigError: a file that is not
     a checkpoint (torch's errors for a truncated file, random bytes or a TorchScript export vary), one whose networks
     do not fit, one trained on another robot (checkpoints name it since 2026-12-25), or one with non-finite weights.
-    Returns the checkpoint's infos."""
-    if not Path(checkpoint).is_file():
-        raise ConfigError(f"checkpoint: no such file {checkpoint}")
+    Returns the checkpoint's infos. Its callers refuse a missing file first, each in its own words."""
     try:
         infos = runner.load(str(checkpoint), load_cfg=load_cfg or None)
     except Exception as exc:
