@@ -170,12 +170,17 @@ def _terms(obs: Mapping[str, Any], adv: _AdversarySection, where: str) -> tuple[
     return tuple(terms)
 
 
-def terms_from_table(observation: Mapping[str, Any], outputs: tuple[str, ...], joint_names: tuple[str, ...],
-                     where: str) -> tuple[AdversaryTerm, ...]:
-    """The terms of an [observation]-shaped table (a contract's, or an adversary training config's)."""
+def observation_from_table(observation: Mapping[str, Any], outputs: tuple[str, ...], joint_names: tuple[str, ...],
+                           where: str) -> tuple[float, tuple[AdversaryTerm, ...]]:
+    """The clip and terms of an [observation]-shaped table (a contract's, or an adversary training config's),
+    checked by the contract's rules: a finite clip > 0, no keys but clip and terms, each term known and sized."""
     _outputs(outputs, where)
     adv = _AdversarySection(file="", rate_hz=1.0, outputs=tuple(outputs), joint_names=tuple(joint_names))
-    return _terms(observation, adv, where)
+    return _observation_head(observation, where).clip, _terms(observation, adv, where)
+
+
+def _observation_head(obs: Mapping[str, Any], where: str) -> _ObservationHead:
+    return _build(_ObservationHead, {k: v for k, v in obs.items() if k != "terms"}, f"{where} [observation]")
 
 
 def output_indices(outputs: tuple[str, ...], where: str) -> np.ndarray:
@@ -198,8 +203,7 @@ def load_adversary_contract(path: Path | str) -> AdversaryContract:
     if not file.is_file():
         raise ContractError(f"{where} [adversary] file: expected a TorchScript file at {file}, not found")
     obs = _section(doc, "observation", where)
-    head: _ObservationHead = _build(_ObservationHead, {k: v for k, v in obs.items() if k != "terms"},
-                                    f"{where} [observation]")
+    head = _observation_head(obs, where)
     terms = _terms(obs, adv, where)
     gold: _GoldenSection = _build(_GoldenSection, _section(doc, "golden", where), f"{where} [golden]")
     obs_dim = sum(t.size for t in terms)

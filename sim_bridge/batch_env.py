@@ -21,6 +21,7 @@ import mujoco
 import numpy as np
 from mujoco.batch import Batch
 
+from bus.errors import ConfigError
 from sim_bridge.model import BuiltModel, ModelSpec, build_model
 from sim_bridge.pd import pd_torque
 from sim_bridge.rewards import AFTER_CLIP, REWARDS, RewardInputs
@@ -188,6 +189,11 @@ class BatchEnv:
             raise ValueError(f"joint_names: expected the model's joints {list(b.joint_names)}, got {list(joint_names)}")
         if missing := [j for j in joint_names if j not in default_joint_angles]:
             raise ValueError(f"default_joint_angles: missing {missing}")
+        base_mass = float(m.body_mass[b.base_body_id])
+        if task.randomize_base_mass and not base_mass + task.added_mass_range[0] > 0:
+            raise ConfigError(f"[task] added_mass_range = {list(task.added_mass_range)}: expected a low end above "
+                              f"-{base_mass:.3f} kg, the mass of the base link {spec.base_link!r} with what fuses "
+                              "into it")
         self.joint_names = tuple(joint_names)
         perm = np.array([b.joint_names.index(j) for j in joint_names])  # policy index -> model joint index
         self._qadr, self._dadr, self._act = b.qpos_adr[perm], b.dof_adr[perm], b.actuator_ids[perm]

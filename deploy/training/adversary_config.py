@@ -17,13 +17,13 @@ from typing import Any, Literal
 
 import numpy as np
 
-from attacker.adversary_contract import AdversaryTerm, output_indices, terms_from_table
+from attacker.adversary_contract import AdversaryTerm, observation_from_table, output_indices
 from attacker.adversary_reward import AdversaryReward
 from attacker.envelope import EnvelopeConfig
 from bus.errors import ConfigError, ContractError
 from bus.records import build, load_toml, to_builtin
 from deploy.config import RobotConfig, load_robot_config
-from deploy.contract import PolicyContract, load_contract
+from deploy.contract import COMMAND_KEYS, PolicyContract, load_contract
 from deploy.training.config import ActorSection, AlgorithmSection, CriticSection, RunnerSection
 from sim_bridge.batch_env import TaskConfig
 
@@ -205,16 +205,18 @@ def load_adversary_config(path: Path | str, **overrides: Any) -> AdversaryTrainC
         raise ConfigError(f"{path} policy: expected a TorchScript policy's contract (the batch environment runs "
                           f"it with torch), got a {contract.format} one")
     task = task_from_contract(f.task, contract, robot)
-    obs_clip = observation.get("clip")
-    if not isinstance(obs_clip, (int, float)) or not obs_clip > 0:
-        raise ConfigError(f"{path} [observation] clip: expected a number > 0, got {obs_clip!r}")
+    for key in COMMAND_KEYS:   # drawn beyond the policy's range, a command is clipped in silence where it observes it
+        (low, high), (p_low, p_high) = getattr(task, key), contract.command_ranges[key]
+        if low < p_low or high > p_high:
+            raise ConfigError(f"{path} [task] {key} = {[low, high]}: expected within the attacked policy's command "
+                              f"range {[p_low, p_high]} ({policy_path} [commands])")
     for term in observation.get("terms") or []:
         # "default_joint_angles": the policy's default pose, in its joint order, written out in the export
         if isinstance(term, dict) and term.get("offset") == "default_joint_angles":
             term["offset"] = contract.default_joint_angles.tolist()
     try:   # the contract's own vocabulary and checks; a config's mistake is a ConfigError
         output_indices(f.adversary.outputs, str(path))
-        terms = terms_from_table(observation, f.adversary.outputs, contract.joint_names, str(path))
+        obs_clip, terms = observation_from_table(observation, f.adversary.outputs, contract.joint_names, str(path))
     except ContractError as exc:
         raise ConfigError(str(exc)) from None
     cfg = AdversaryTrainConfig(

@@ -17,6 +17,9 @@ from bus.records import build, load_toml, to_builtin
 from deploy.config import RobotConfig, load_robot_config
 from sim_bridge.batch_env import TaskConfig
 
+# [task] keys with no default that fits every robot: one left out would train the robot on another robot's PD.
+_ROBOT_TASK_KEYS = ("kp", "kd", "action_scale")
+
 
 @dataclass(frozen=True, slots=True)
 class DistributionSection:
@@ -178,6 +181,11 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
         for key, value in overrides["task"].items():
             both = isinstance(value, dict) and isinstance(task.get(key), dict)
             task[key] = {**task[key], **value} if both else value
+    task_raw = raw.get("task")
+    if missing := [k for k in _ROBOT_TASK_KEYS if not isinstance(task_raw, dict) or k not in task_raw]:
+        raise ConfigError(f"{path} [task]: missing {missing}: the PD gains and action scale are the robot's "
+                          "(legged_gym's A1 kp 20, kd 0.5, action_scale 0.25; ANYmal C 80, 2, 0.5), so a training "
+                          "config sets them")
     if "max_push_force_n" in raw.get("task", {}):
         raise ConfigError(f"{path} [task] max_push_force_n: the push bound is the robot file's max_push_force_n; "
                           "remove it here")

@@ -159,6 +159,11 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
     f: _RobustifyFile = build(_RobustifyFile, raw, str(path))
     rel = path.parent
     warmup = 0 if f.checkpoint else f.critic_warmup_iterations
+    last = warmup + f.max_iterations - 1   # the run's last checkpoint, model_<last>.pt
+    if f.select is not None and f.select.from_checkpoint > last:
+        raise ConfigError(f"{path} [select] from_checkpoint = {f.select.from_checkpoint}: expected at most {last}, "
+                          f"the run's last checkpoint ({warmup} warm-up and {f.max_iterations} finetuning "
+                          "iterations, counted from 0): no checkpoint would be screened")
     try:
         train = load_train_config(rel / f.train_config, seed=f.seed, run_dir=rel / f.run_dir,
                                   export_dir=rel / f.export_dir, max_iterations=warmup + f.max_iterations,

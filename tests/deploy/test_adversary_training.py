@@ -53,7 +53,12 @@ def test_bad_configs_are_refused_naming_the_key(tmp_path):
                           ("[task]", "[task]\nkp = 30.0", "kp"),
                           ("rate_hz = 10.0", "rate_hz = 7.0", "rate_hz"),
                           ("envelope_scale = 1.0", 'envelope_scale = 1.0\noutput_range = { base_force_z = [0, 1] }',
-                           "output_range")]:
+                           "output_range"),
+                          # a bool is no number (Python's True == 1), and the contract refuses keys it does not know
+                          ("clip = 100.0", "clip = true", "clip"),
+                          ("clip = 100.0", "clip = 100.0\nclamp = 1.0", "clamp"),
+                          # drawn beyond the policy's [-1, 1], the commands would be clipped where it observes them
+                          ("lin_vel_x = [-0.5, 0.5]", "lin_vel_x = [-1.5, 0.5]", r"lin_vel_x = \[-1.5, 0.5\]")]:
         bad = tmp_path / "bad.toml"
         assert old in text
         bad.write_text(text.replace(old, new, 1))

@@ -140,6 +140,9 @@ def _no_motor_sim_bridge(doc: dict) -> None:
     ("configs/a1_hw.toml", lambda d: d["daemon"].update(control_period_s=0.01), "reply_timeout_s: expected at most"),
     ("configs/a1_hw.toml", _no_motor_sim_bridge, "RL_calf_joint"),
     ("configs/a1_sim.toml", lambda d: d.update(robot_id=""), r"a1_sim.toml: robot_id: expected a non-empty name"),
+    # a finetune that could screen no checkpoint (found only at its end until 2026-12-25)
+    ("configs/robustify/a1_flat_700_push.toml", lambda d: d.update(select={"from_checkpoint": 5000}),
+     r"from_checkpoint = 5000: expected at most 219"),
 ])
 def test_a_config_the_run_could_not_honour_is_refused_at_load(name, edit, message, tmp_path):
     path = _mutated(tmp_path, name, edit)

@@ -73,6 +73,9 @@ def test_the_committed_configs_load_with_the_robots_push_bounds() -> None:
     (lambda t: t.replace("kp = 20.0", "kp = -20.0"), "kp=-20.0"),
     (lambda t: t.replace("friction_range = [0.5, 1.25]", "friction_range = [-1.0, 0.5]"), "friction_range="),
     (lambda t: t.replace("clip_obs = 100.0", "clip_obs = 0.0"), "clip_obs=0.0"),
+    # trained on the defaults until 2026-12-25: the A1's gains for any robot
+    (lambda t: t.replace("kp = 20.0\n", ""), "[task]: missing ['kp']"),
+    (lambda t: t.replace("[task]", "[other]", 1), "[task]: missing ['kp', 'kd', 'action_scale']"),
 ])
 def test_a_bad_training_config_is_refused_naming_the_key(tmp_path: Path, edit, message: str) -> None:
     bad = tmp_path / "train" / "bad.toml"
@@ -81,6 +84,14 @@ def test_a_bad_training_config_is_refused_naming_the_key(tmp_path: Path, edit, m
     bad.write_text(edit(A1_TRAIN.read_text()))
     with pytest.raises(ConfigError, match=re.escape(message)):
         load_train_config(bad)
+
+
+def test_an_added_mass_that_leaves_the_base_massless_is_refused_when_the_environment_is_built() -> None:
+    cfg = load_train_config(A1_TRAIN, num_envs=4)
+    cfg = dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, added_mass_range=(-100.0, 1.0)))
+    with pytest.raises(ConfigError, match=r"added_mass_range = \[-100.0, 1.0\]: expected a low end above -\d"):
+        make_env(cfg)
+    make_env(dataclasses.replace(cfg, task=dataclasses.replace(cfg.task, randomize_base_mass=False)))  # not drawn
 
 
 def test_a_short_run_learns_more_than_the_same_run_without_updates(trained: Path, tmp_path: Path) -> None:
