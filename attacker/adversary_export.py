@@ -22,6 +22,7 @@ import torch
 
 from attacker.adversary import AdversaryNetwork
 from attacker.adversary_contract import PER_JOINT, PER_OUTPUT, TERM_SIZES, load_adversary_contract
+from bus.files import replacing_files
 
 # The paper's human-comparison adversary: no joint states, base forces and the twist, at 5 Hz.
 DEFAULT_TERMS: tuple[dict[str, Any], ...] = (
@@ -48,29 +49,29 @@ def export_adversary(module: torch.nn.Module, out_dir: Path | str, *, terms: Seq
                      rng: np.random.Generator, name: str = "adversary") -> Path:
     """Write `<name>.pt` and `<name>.toml` into `out_dir`; returns the contract's path."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    net_path, contract_path = out_dir / f"{name}.pt", out_dir / f"{name}.toml"
     obs_dim = _obs_dim(terms, len(joint_names), len(outputs))
     module = module.eval()
     golden_obs = rng.uniform(-1.0, 1.0, obs_dim).astype(np.float32)
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", category=DeprecationWarning)   # torch 2.13 deprecates TorchScript
-        torch.jit.script(module).save(str(net_path))
-        written = torch.jit.load(str(net_path))
-    # the golden output is what the written file computes, so the pair also checks that export kept the network
-    with torch.inference_mode():
-        golden_out = written(torch.from_numpy(golden_obs).view(1, -1)).reshape(-1)
-    adversary: dict[str, Any] = {"file": net_path.name, "rate_hz": float(rate_hz), "outputs": list(outputs)}
-    if joint_names:
-        adversary["joint_names"] = list(joint_names)
-    fields = {
-        "adversary": adversary,
-        "observation": {"clip": float(obs_clip), "terms": [_plain(t) for t in terms]},
-        "golden": {"obs": [float(v) for v in golden_obs], "output": [float(v) for v in golden_out], "atol": 1e-5},
-    }
-    contract_path.write_text(tomli_w.dumps(fields))
-    AdversaryNetwork(load_adversary_contract(contract_path))
-    return contract_path
+    with replacing_files(out_dir, name) as staging:   # a refused export leaves the one it would replace
+        net_path, contract_path = staging / f"{name}.pt", staging / f"{name}.toml"
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=DeprecationWarning)   # torch 2.13 deprecates TorchScript
+            torch.jit.script(module).save(str(net_path))
+            written = torch.jit.load(str(net_path))
+        # the golden output is what the written file computes, so the pair also checks that export kept the network
+        with torch.inference_mode():
+            golden_out = written(torch.from_numpy(golden_obs).view(1, -1)).reshape(-1)
+        adversary: dict[str, Any] = {"file": net_path.name, "rate_hz": float(rate_hz), "outputs": list(outputs)}
+        if joint_names:
+            adversary["joint_names"] = list(joint_names)
+        fields = {
+            "adversary": adversary,
+            "observation": {"clip": float(obs_clip), "terms": [_plain(t) for t in terms]},
+            "golden": {"obs": [float(v) for v in golden_obs], "output": [float(v) for v in golden_out], "atol": 1e-5},
+        }
+        contract_path.write_text(tomli_w.dumps(fields))
+        AdversaryNetwork(load_adversary_contract(contract_path))
+    return out_dir / contract_path.name
 
 
 class _Mlp(torch.nn.Module):

@@ -11,7 +11,6 @@ File layout in `out_dir` (with the default name "policy"):
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -22,6 +21,7 @@ import tomli_w
 import torch
 
 from bus.errors import ContractError
+from bus.files import replacing_files
 from deploy.contract import TERM_ALIASES, TERM_SIZES, term_size
 from deploy.policy import load_policy
 
@@ -158,7 +158,6 @@ def export_policy(
     state = dict(state_shapes or {})
     _check_fields(contract_fields, formats, state)
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     obs_dim = _obs_dim(contract_fields)
     golden = default_golden_obs(obs_dim) if golden_obs is None else np.asarray(golden_obs, dtype=np.float32)
     if golden.shape != (obs_dim,):
@@ -171,28 +170,32 @@ def export_policy(
     module.eval()  # dropout or normalisation updates must not reach the exported graph
     written: dict[str, Path] = {}
     try:
-        for fmt in formats:
-            policy_path = out_dir / f"{name}{_SUFFIX[fmt]}"
-            if fmt == "torchscript":
-                _export_torchscript(module, policy_path, example)
-            else:
-                _export_onnx(module, policy_path, example, state)
-            action = _run_exported(fmt, policy_path, golden)
-            reference = _run_module(module, golden, state if fmt == "onnx" else {})
-            atol = float(contract_fields.get("golden", {}).get("atol", 1e-5))
-            if not np.max(np.abs(action - reference)) <= atol:
-                raise ContractError(
-                    f"export {policy_path}: the exported file differs from the module by "
-                    f"{np.max(np.abs(action - reference)):.3g} on the golden obs, expected <= atol {atol:g}"
-                )
-            fields = _plain(contract_fields)
-            fields["policy"] = {**fields["policy"], "file": policy_path.name, "format": fmt}
-            fields["golden"] = {"atol": 1e-5, **fields.get("golden", {}), "obs": golden.tolist(),
-                                "action": action.tolist()}
-            contract_path = out_dir / f"{name}{_CONTRACT_SUFFIX[fmt]}"
-            contract_path.write_text(tomli_w.dumps(fields))
-            load_policy(contract_path, joint_names, period)  # refuse now rather than on the robot
-            written[fmt] = contract_path
+        with replacing_files(out_dir, name) as staging:
+            for fmt in formats:
+                policy_path = staging / f"{name}{_SUFFIX[fmt]}"
+                if fmt == "torchscript":
+                    _export_torchscript(module, policy_path, example)
+                else:
+                    _export_onnx(module, policy_path, example, state)
+                action = _run_exported(fmt, policy_path, golden)
+                reference = _run_module(module, golden, state if fmt == "onnx" else {})
+                atol = float(contract_fields.get("golden", {}).get("atol", 1e-5))
+                if not np.all(np.isfinite(action)):
+                    raise ContractError(f"export {out_dir / policy_path.name}: the exported network gives non-finite "
+                                        "actions for the golden obs; nothing was written")
+                if not np.max(np.abs(action - reference)) <= atol:
+                    raise ContractError(
+                        f"export {out_dir / policy_path.name}: the exported file differs from the module by "
+                        f"{np.max(np.abs(action - reference)):.3g} on the golden obs, expected <= atol {atol:g}"
+                    )
+                fields = _plain(contract_fields)
+                fields["policy"] = {**fields["policy"], "file": policy_path.name, "format": fmt}
+                fields["golden"] = {"atol": 1e-5, **fields.get("golden", {}), "obs": golden.tolist(),
+                                    "action": action.tolist()}
+                contract_path = staging / f"{name}{_CONTRACT_SUFFIX[fmt]}"
+                contract_path.write_text(tomli_w.dumps(fields))
+                load_policy(contract_path, joint_names, period)  # refuse now rather than on the robot
+                written[fmt] = out_dir / contract_path.name
     finally:
         module.train(was_training)
     return written
@@ -231,6 +234,4 @@ def _run_exported(fmt: str, path: Path, obs: np.ndarray) -> np.ndarray:
                  for i in session.get_inputs()[1:]}
         feeds[session.get_inputs()[0].name] = obs.reshape(1, -1)
         action = session.run(None, feeds)[0].reshape(-1).astype(np.float64)
-    if not all(math.isfinite(v) for v in action):
-        raise ContractError(f"export {path}: the exported network gives non-finite actions for the golden obs")
     return action

@@ -197,3 +197,19 @@ def test_an_output_list_the_network_does_not_match_is_refused(tmp_path):
     with pytest.raises(ContractError, match=r"adversary.toml \[adversary\] outputs: expected the network to give 4 "
                                             r"outputs \(one per name\), got 5"):
         make_source("learned", LIMITS, period_s=PERIOD_S, contract=path)
+
+
+def test_a_refused_export_leaves_the_adversary_it_would_replace_as_it_was(tmp_path):
+    from attacker.adversary_export import DEFAULT_OUTPUTS, DEFAULT_TERMS, _Mlp, _obs_dim, export_adversary
+
+    export_random_adversary(tmp_path, rng=np.random.default_rng(0))
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    broken = _Mlp([_obs_dim(DEFAULT_TERMS, 0, len(DEFAULT_OUTPUTS)), 8, len(DEFAULT_OUTPUTS)])
+    with torch.no_grad():
+        for p in broken.parameters():
+            p.fill_(math.nan)   # its golden output is NaN: the contract written cannot load
+    with pytest.raises(ContractError):
+        export_adversary(broken, tmp_path, terms=DEFAULT_TERMS, outputs=DEFAULT_OUTPUTS, rate_hz=5.0,
+                         rng=np.random.default_rng(1))
+    # adversary.pt and its contract were overwritten before the refusal until 2026-12-25
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -139,6 +140,19 @@ def test_onnx_export_acts_like_torchscript(tmp_path: Path, hidden: tuple[int, ..
     assert ox.contract.format == "onnx"
     for obs in observations(20):
         np.testing.assert_allclose(ox.act(obs), ts.act(obs), rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("fmt", ["torchscript", "onnx"])
+def test_a_refused_export_leaves_the_export_it_would_replace_as_it_was(tmp_path: Path, fmt: str) -> None:
+    export_policy(actor(), tmp_path, contract_fields=fields())
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    broken = actor()
+    with torch.no_grad():
+        broken[-1].bias[3] = math.inf   # finite observations, a non-finite action
+    with pytest.raises(ContractError, match=r"non-finite actions for the golden obs; nothing was written"):
+        export_policy(broken, tmp_path, contract_fields=fields(), formats=(fmt,))
+    # policy.pt was overwritten before the refusal until 2026-12-25, leaving it out of step with its contract
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
 
 def test_exported_contract_writes_every_field(tmp_path: Path) -> None:
