@@ -80,9 +80,9 @@ class ModelSpec:
             "impratio": (self.impratio > 0, "> 0"),
             "armature_kgm2": (self.armature_kgm2 >= 0, ">= 0 kg m^2"),
         }
-        for name, (ok, expected) in checks.items():
+        for name, (ok, expected) in checks.items():   # a ValueError: records.build names the file and [model]
             if not ok:
-                raise ModelBuildError(f"ModelSpec.{name}: expected {expected}, got {getattr(self, name)!r}")
+                raise ValueError(f"{name}: expected {expected}, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,10 +130,10 @@ def urdf_path(package: str, file: str) -> pathlib.Path:
         return path
     available = sorted(p.name for p in robots.iterdir() if p.is_dir()) if robots.is_dir() else []
     if not (robots / package).is_dir():
-        raise ModelBuildError(f"urdf_path: no robot package {package!r} (looked for {path}); "
+        raise ModelBuildError(f"[model] urdf_package: no robot package {package!r} (looked for {path}); "
                               f"available robot packages: {available}")
     urdfs = sorted(str(p.relative_to(robots / package)) for p in (robots / package).rglob("*.urdf"))
-    raise ModelBuildError(f"urdf_path: no file {file!r} in robot package {package!r} (looked for {path}); "
+    raise ModelBuildError(f"[model] urdf_file: no file {file!r} in robot package {package!r} (looked for {path}); "
                           f"its URDFs: {urdfs}; available robot packages: {available}")
 
 
@@ -159,7 +159,7 @@ def build_model(spec: ModelSpec, *, training: bool = False) -> BuiltModel:
              "base_contact_links": spec.base_contact_links, "imu_link": (spec.imu_link,) if spec.imu_link else ()}
     for key, names in named.items():
         if unknown := [n for n in names if n not in links]:
-            raise ModelBuildError(f"{path} {key}: no link {unknown}; the URDF's links: {links}")
+            raise ModelBuildError(f"[model] {key}: no link {unknown} in {path}; its links: {links}")
     colliding = {g for g, link in link_of.items() if any(s in link for s in spec.collision_links)}
     for geom in mjspec.geoms:
         geom.contype = _ROBOT_CONTYPE if geom.name in colliding else 0
@@ -167,8 +167,8 @@ def build_model(spec: ModelSpec, *, training: bool = False) -> BuiltModel:
     foot_geoms = [_foot_sphere(mjspec, link_of, colliding, link, path) for link in spec.foot_links]
     base_geoms = [g for g in colliding if link_of[g] in spec.base_contact_links]
     if not base_geoms:
-        raise ModelBuildError(f"{path} base_contact_links {list(spec.base_contact_links)}: none of their geoms "
-                              f"can touch the floor with collision_links {list(spec.collision_links)}")
+        raise ModelBuildError(f"[model] base_contact_links {list(spec.base_contact_links)}: none of their geoms in "
+                              f"{path} can touch the floor with collision_links {list(spec.collision_links)}")
     if training:
         for geom in [g for g in mjspec.geoms if not g.contype]:
             mjspec.delete(geom)
@@ -264,10 +264,11 @@ def _foot_sphere(mjspec: mujoco.MjSpec, link_of: dict[str, str], colliding: set[
     sphere = mujoco.mjtGeom.mjGEOM_SPHERE
     spheres = [g for g, owner in link_of.items() if owner == link and mjspec.geom(g).type == sphere]
     if len(spheres) != 1:
-        raise ModelBuildError(f"{path} foot link {link!r}: expected one collision sphere, got {spheres}")
+        raise ModelBuildError(f"[model] foot_links: {link!r} in {path}: expected one collision sphere, got "
+                              f"{spheres}")
     if spheres[0] not in colliding:
-        raise ModelBuildError(f"{path} foot link {link!r}: its sphere cannot touch the floor; add a substring of "
-                              "the link name to collision_links")
+        raise ModelBuildError(f"[model] collision_links: the sphere of foot link {link!r} in {path} cannot touch "
+                              "the floor; add a substring of the link name to collision_links")
     return spheres[0]
 
 

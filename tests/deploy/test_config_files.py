@@ -140,6 +140,9 @@ def _no_motor_sim_bridge(doc: dict) -> None:
     ("configs/a1_hw.toml", lambda d: d["daemon"].update(control_period_s=0.01), "reply_timeout_s: expected at most"),
     ("configs/a1_hw.toml", _no_motor_sim_bridge, "RL_calf_joint"),
     ("configs/a1_sim.toml", lambda d: d.update(robot_id=""), r"a1_sim.toml: robot_id: expected a non-empty name"),
+    # named "a1.toml.ModelSpec.physics_dt_s" until 2026-12-25
+    ("configs/robots/a1.toml", lambda d: d["model"].update(physics_dt_s=-0.005),
+     r"a1.toml.model: physics_dt_s: expected > 0 s, got -0.005"),
     # a finetune that could screen no checkpoint (found only at its end until 2026-12-25)
     ("configs/robustify/a1_flat_700_push.toml", lambda d: d.update(select={"from_checkpoint": 5000}),
      r"from_checkpoint = 5000: expected at most 219"),

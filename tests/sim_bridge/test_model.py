@@ -332,5 +332,6 @@ def test_links_that_cannot_play_their_part_are_rejected_by_name(change, in_messa
 )
 def test_spec_rejects_out_of_range_values_naming_the_field(change):
     (field,) = change
-    with pytest.raises(ModelBuildError, match=f"ModelSpec.{field}: expected"):
+    with pytest.raises(ValueError, match=f"^{field}: expected"):
         dataclasses.replace(A1, **change)
+
