@@ -9,6 +9,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
+from bus.errors import ConfigError
+
 
 @contextlib.contextmanager
 def replacing_files(out_dir: Path, name: str) -> Iterator[Path]:
@@ -23,3 +25,14 @@ def replacing_files(out_dir: Path, name: str) -> Iterator[Path]:
             os.replace(path, out_dir / path.name)   # same file system: each move is atomic
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def existing_file(path: Path | str, what: str) -> Path:
+    """`path` if it is a file; else a ConfigError naming `what` (a flag or key) and whether the path is a folder
+    or not there at all."""
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{what}: {path} is a folder; expected a file")
+    if not path.is_file():
+        raise ConfigError(f"{what}: no such file {path}")
+    return path

@@ -24,7 +24,7 @@ import torch
 from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
-from bus.errors import ConfigError
+from bus.files import existing_file
 from deploy.training.adversary_config import AdversaryTrainConfig
 from deploy.training.adversary_env import AdversaryEnv
 from deploy.training.trainer import load_checkpoint, prepare_run_dir, resume_run, rng_state
@@ -174,8 +174,7 @@ def format_line(line: dict[str, Any]) -> str:
 
 def load_adversary_actor(cfg: AdversaryTrainConfig, checkpoint: Path) -> torch.nn.Module:
     """The deterministic actor of a checkpoint, as a TorchScript-able module."""
-    if not Path(checkpoint).is_file():
-        raise ConfigError(f"checkpoint: no such file {checkpoint}")
+    existing_file(checkpoint, "checkpoint")
     env = AdversaryEnv(cfg, num_envs=1)
     runner, _ = make_runner(cfg, env)
     load_checkpoint(runner, checkpoint, cfg.robot.name, actor=True)

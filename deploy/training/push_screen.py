@@ -186,8 +186,9 @@ def screen_checkpoints(cfg: TrainConfig, checkpoints: Sequence[Path], screen: Pu
     """Each checkpoint's deterministic actor through `screen_policy` (the same trials for each); a row each."""
     from deploy.training.trainer import load_actor
 
-    return [{"checkpoint": path.name, **screen_policy(cfg, load_actor(cfg, path), screen, ranges, path.name, log)}
-            for path in checkpoints]
+    actors = [load_actor(cfg, path) for path in checkpoints]   # every one refused or loaded before the first screen
+    return [{"checkpoint": path.name, **screen_policy(cfg, actor, screen, ranges, path.name, log)}
+            for path, actor in zip(checkpoints, actors, strict=True)]
 
 
 def load_screen_policy(cfg: TrainConfig, contract_path: Path) -> tuple[Policy, dict[str, tuple[float, float]]]:

@@ -27,6 +27,7 @@ from tensordict import TensorDict
 from attacker.adversary import AdversaryNetwork
 from attacker.adversary_contract import AdversaryContract, load_adversary_contract
 from bus.errors import ConfigError, ContractError
+from bus.files import existing_file
 from bus.records import build, load_toml
 from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
@@ -183,8 +184,8 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
         raise ContractError(f"{adversary.path}: its joints {list(adversary.joint_names)} are not the robot's "
                             f"{list(train.robot.joint_names)}")
     checkpoint = (rel / f.checkpoint).resolve() if f.checkpoint else None
-    if checkpoint is not None and not checkpoint.is_file():
-        raise ConfigError(f"{path} checkpoint: no such file {checkpoint}")
+    if checkpoint is not None:
+        existing_file(checkpoint, f"{path} checkpoint")
     return RobustifyConfig(path=path, file=f, train=train, policy_contract=policy, adversary=adversary,
                            checkpoint=checkpoint, task_overrides=task_table)
 

@@ -32,6 +32,7 @@ from rsl_rl.runners import OnPolicyRunner
 from tqdm import tqdm
 
 from bus.errors import ConfigError
+from bus.files import existing_file
 from deploy.training.config import TrainConfig
 from deploy.training.symmetry import JointMirror
 from deploy.training.vec_env import RslVecEnv
@@ -240,8 +241,7 @@ def resume_run(runner: OnPolicyRunner, env: Any, resume: Path, name: str,
     """`--resume`: the checkpoint's networks, optimiser and generators into `runner` and `env` (whose `.env` is
     the batch environment); returns the first iteration to run, the samples and wall time so far, and the library
     versions to save (`resumed_versions`)."""
-    if not Path(resume).is_file():
-        raise ConfigError(f"--resume: no such checkpoint {resume}")
+    existing_file(resume, "--resume")
     infos = load_checkpoint(runner, resume, robot)
     if infos.get("config_name") not in (None, name):
         raise ConfigError(f"--resume {resume}: a checkpoint of {infos['config_name']!r}, not {name!r}")
@@ -288,8 +288,7 @@ def format_line(line: dict[str, Any]) -> str:
 
 def load_actor(cfg: TrainConfig, checkpoint: Path) -> torch.nn.Module:
     """The deterministic actor of a checkpoint (observation normaliser included), as rsl_rl exports it."""
-    if not Path(checkpoint).is_file():
-        raise ConfigError(f"checkpoint: no such file {checkpoint}")
+    existing_file(checkpoint, "checkpoint")
     small = _replace_num_envs(cfg, 1)
     env = make_env(small)
     runner, _ = make_runner(small, env)

@@ -79,6 +79,26 @@ def test_bad_screens_and_policies_are_refused(tmp_path):
         load_screen_policy(_a1(), export / "swapped.toml")
 
 
+def test_every_checkpoint_is_refused_or_loaded_before_the_first_is_screened(tmp_path, monkeypatch):
+    from deploy.training import push_screen
+    from deploy.training.trainer import train
+
+    cfg = dataclasses.replace(load_train_config(A1_TRAIN, num_envs=4, max_iterations=1, run_dir=tmp_path / "run"),
+                              num_threads=1)
+    first = train(cfg, progress=False, echo=lambda s: None).checkpoint
+    screened = []
+    monkeypatch.setattr(push_screen, "screen_policy", lambda *a, **k: screened.append(a) or {})
+    ranges = {k: getattr(cfg.task, k) for k in ("lin_vel_x", "lin_vel_y", "ang_vel_z")}
+    # until 2026-12-25 the first was screened (minutes, at the default 1,024 trials) before the second was refused
+    with pytest.raises(ConfigError, match=r"checkpoint: no such file .*model_9\.pt"):
+        push_screen.screen_checkpoints(cfg, [first, tmp_path / "run" / "model_9.pt"], PushScreen(), ranges)
+    with pytest.raises(ConfigError, match=r"checkpoint: .*run is a folder; expected a file"):
+        push_screen.screen_checkpoints(cfg, [first, tmp_path / "run"], PushScreen(), ranges)
+    assert screened == []
+    push_screen.screen_checkpoints(cfg, [first], PushScreen(), ranges)
+    assert len(screened) == 1
+
+
 def _broken(checkpoint: Path, out: Path) -> Path:
     """The checkpoint with its actor's output bias pushed to +3: every joint target 0.75 rad off, a robot that falls."""
     c = torch.load(str(checkpoint), weights_only=False)
@@ -182,10 +202,10 @@ def test_the_limits_rule_out_the_checkpoints_outside_them(tmp_path):
                              ("max_yaw_rmse = 0.2\nmax_walk_error = 0.05", "model_0.pt"),
                              ("max_tracking_rmse = 0.15\nmax_yaw_rmse = 0.2\nmax_walk_error = 0.05", "model_9.pt"),
                              ("max_tracking_rmse = 0.05", "model_0.pt")):   # none within: all are candidates
-        cfg = load_robustify_config(_robustify_file(tmp_path, f"[select]\n{limits}\n"))
+        cfg = load_robustify_config(_robustify_file(tmp_path, f"[select]\nfrom_checkpoint = 0\n{limits}\n"))
         screen = CheckpointScreen(cfg, log=lambda _: None)
         screen.rows = rows
         assert screen.choose(last).name == expected, limits
     for key in ("max_tracking_rmse", "max_yaw_rmse", "max_walk_error"):
         with pytest.raises(ConfigError, match=key):
-            load_robustify_config(_robustify_file(tmp_path, f"[select]\n{key} = -1.0\n"))
+            load_robustify_config(_robustify_file(tmp_path, f"[select]\nfrom_checkpoint = 0\n{key} = -1.0\n"))
