@@ -163,6 +163,9 @@ class OnnxPolicy:
         # One thread each: the tick is latency-bound, and spinning thread pools steal the bridge's core.
         opts.intra_op_num_threads = 1
         opts.inter_op_num_threads = 1
+        # Fatal only: onnxruntime also writes each failed run's error to stderr in colour, where the exception it
+        # raises carries the same text into the ContractError (at load) or the daemon's fault (at a tick).
+        opts.log_severity_level = 4
         try:
             self._session = ort.InferenceSession(
                 str(contract.policy_file), sess_options=opts, providers=["CPUExecutionProvider"]

@@ -155,6 +155,24 @@ def test_a_refused_export_leaves_the_export_it_would_replace_as_it_was(tmp_path:
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
 
+def test_an_onnx_policy_with_a_symbolic_observation_size_is_refused_without_onnxruntimes_log(tmp_path: Path,
+                                                                                               capfd) -> None:
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(actor(num_obs=45), torch.zeros(1, 45), str(tmp_path / "policy.onnx"), input_names=["obs"],
+                          output_names=["actions"], dynamic_axes={"obs": {1: "d"}}, dynamo=False)
+    doc = fields()
+    doc["policy"] = doc["policy"] | {"format": "onnx"}
+    path = write_contract(tmp_path / "policy.toml", "policy.onnx", np.zeros(48, np.float32), np.zeros(12),
+                          policy=doc["policy"])
+    capfd.readouterr()
+    with pytest.raises(ContractError, match=r"\[observation\]: policy rejected a \(1, 48\) observation"):
+        load_policy(path, A1, 0.02)
+    assert capfd.readouterr().err == ""   # onnxruntime's own coloured copy of the error went to stderr until 2026-12-25
+
+
 def test_exported_contract_writes_every_field(tmp_path: Path) -> None:
     path = export_policy(actor(), tmp_path, contract_fields=fields(), formats=("onnx",))["onnx"]
     doc = tomllib.loads(path.read_text())
