@@ -20,7 +20,7 @@ from bus.records import build, load_toml, require
 from bus.zenoh_transport import ZenohConfig
 from deploy.watchdog import WatchdogConfig
 from estimator.leg_odometry import EstimatorConfig
-from hw_bridge.config import CanConfig, check_against_robot
+from hw_bridge.config import CanConfig, check_against_robot, check_gains
 from sim_bridge.bridge import SimConfig
 from sim_bridge.imu import ImuNoise
 from sim_bridge.model import ModelSpec
@@ -263,6 +263,9 @@ def _check_can_fits(run: _RunFile, robot: RobotConfig, path: Path) -> None:
     m = robot.model
     lower, upper, effort = urdf_joint_limits(urdf_path(m.urdf_package, m.urdf_file), robot.joint_names)
     check_against_robot(run.can, robot.joint_names, lower, upper, effort, str(path))
+    where = f"{path} (robot file {run.robot})"
+    check_gains(run.can, robot.joint_names, {f"{where} [stand]": (robot.stand.kp, robot.stand.kd),
+                                             f"{where} [damp]": (0.0, robot.damp.kd)})
 
 
 def load_run_config(path: Path | str, *, policy: str | None = None, estimator: str | None = None,

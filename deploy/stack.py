@@ -107,6 +107,11 @@ def build_stack(cfg: RunConfig, *, lockstep: bool, seed: int,
 
         policy = load_policy(cfg.policy_path, cfg.robot.joint_names, cfg.daemon.control_period_s)
     simulated = cfg.bridge.kind in SIM_BRIDGES
+    if policy is not None and not simulated:   # refused before a motor is enabled, not clipped on the robot
+        from hw_bridge.config import check_gains
+
+        c = policy.contract
+        check_gains(cfg.can, c.joint_names, {f"{cfg.policy_path} [gains]": (c.kp, c.kd)})
     if lockstep and not simulated:
         raise ConfigError(f"--lockstep: simulated time needs a simulator; the {cfg.bridge.kind} bridge drives a robot "
                           "on the wall clock")

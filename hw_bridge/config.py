@@ -9,7 +9,9 @@ the joints against the URDF's once the robot is known.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -160,9 +162,31 @@ def check_against_robot(can: CanConfig, joint_names: tuple[str, ...], lower_rad:
                 raise ConfigError(f"{key}: the joint's URDF travel [{travel[0]:.3f}, {travel[1]:.3f}] rad is "
                                   f"[{motor.min():.2f}, {motor.max():.2f}] rad at the motor; expected it within the "
                                   f"{m.actuator}'s ±{lim.p_max:g} rad (change zero_offset_rad or gear_ratio)")
+        if m.startup_range_rad is not None:   # a motor reads no further than ±p_max: beyond, it would saturate
+            motor = m.direction * (np.array(m.startup_range_rad) - m.zero_offset_rad) * m.gear_ratio
+            if np.max(np.abs(motor)) > lim.p_max:
+                raise ConfigError(f"{key} startup_range_rad: {list(m.startup_range_rad)} rad is "
+                                  f"[{motor.min():.2f}, {motor.max():.2f}] rad at the motor; expected it within the "
+                                  f"{m.actuator}'s ±{lim.p_max:g} rad, which is all a motor can report")
         if m.torque_limit_nm > effort_nm[i] + 1e-9:
             raise ConfigError(f"{key} torque_limit_nm: expected <= the URDF effort limit {effort_nm[i]:g} N·m, "
                               f"got {m.torque_limit_nm:g}")
+
+
+def check_gains(can: CanConfig, joint_names: Sequence[str], gains: Mapping[str, tuple[Any, Any]]) -> None:
+    """Each named (kp, kd) pair, joint side (a number, or one per joint of `joint_names`), must be one the joint's
+    actuator can be sent: kp_max and kd_max x gear_ratio^2. The bridge would clip the rest in silence (a damp mode
+    damping less than its file says, a policy run at gains it was not trained for)."""
+    for what, (kp, kd) in gains.items():
+        kp, kd = (np.broadcast_to(np.asarray(v, dtype=np.float64), (len(joint_names),)) for v in (kp, kd))
+        for i, joint in enumerate(joint_names):
+            m, lim = can.motors[joint], can.limits(joint)
+            g2 = m.gear_ratio ** 2
+            for name, value, most in (("kp", kp[i], lim.kp_max * g2), ("kd", kd[i], lim.kd_max * g2)):
+                if value > most + 1e-9:
+                    raise ConfigError(f"{what} {name} {value:g} on {joint}: expected <= {most:g}, the most its "
+                                      f"actuator {m.actuator!r} takes ({name}_max {getattr(lim, name + '_max'):g} x "
+                                      f"gear_ratio {m.gear_ratio:g} squared); the bridge would clip it")
 
 
 def startup_range(can: CanConfig, joint: str, lower_rad: float, upper_rad: float) -> tuple[float, float]:

@@ -136,6 +136,26 @@ def test_a_twist_outside_the_policys_command_ranges_is_refused_before_the_run(ca
     assert "--twist lin_vel_x 3: outside the policy's command range [-1, 1]" in capsys.readouterr().err
 
 
+def test_a_policy_whose_gains_its_motors_cannot_take_is_refused_before_a_motor_is_enabled(tmp_path, capsys):
+    # the CAN bridge clipped them in silence until 2026-12-25: the policy ran at gains it was not trained for
+    import shutil
+    import tomllib
+
+    import tomli_w
+
+    from deploy.cli import main
+
+    export = tmp_path / "policy"
+    shutil.copytree("configs/policies/a1_flat_700_push", export)
+    doc = tomllib.loads((export / "policy.toml").read_text())
+    doc["gains"]["kd"] = 25.0   # the A1's actuators take kd <= 5 x gear_ratio 2 squared = 20 at the joint
+    (export / "policy.toml").write_text(tomli_w.dumps(doc))
+    assert main(["run", "--config", "configs/a1_hw.toml", "--policy", str(export / "policy.toml"),
+                 "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "policy.toml [gains] kd 25 on FR_hip_joint: expected <= 20" in err and "the bridge would clip it" in err
+
+
 @pytest.mark.parametrize("command", [["run", "--lockstep", "--duration", "1"], ["campaign", "--trials", "1"]])
 def test_a_learned_adversary_of_another_robot_is_refused_before_the_robot_moves(command, capsys):
     # it used to fail only at its first proposal: the tick faulted, the robot damped and fell, and the exit was 0

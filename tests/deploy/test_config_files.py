@@ -127,6 +127,11 @@ def _no_motor_sim_bridge(doc: dict) -> None:
     del doc["can"]["motors"]["RL_calf_joint"]
 
 
+def _weak_calf(doc: dict) -> None:
+    doc["can"]["actuators"] = {"weak": {"p_max": 12.5, "v_max": 50.0, "kp_max": 500.0, "kd_max": 0.3, "t_max": 18.0}}
+    doc["can"]["motors"]["FR_calf_joint"]["actuator"] = "weak"
+
+
 # Wrong values that loaded and then crashed a run, failed every tick, or ran a robot that was not the one configured
 # (found by fuzzing the committed files, 2026-12-25): each is refused at load now, naming the key.
 @pytest.mark.parametrize("name, edit, message", [
@@ -140,6 +145,11 @@ def _no_motor_sim_bridge(doc: dict) -> None:
     ("configs/a1_hw.toml", lambda d: d["daemon"].update(control_period_s=0.01), "reply_timeout_s: expected at most"),
     ("configs/a1_hw.toml", _no_motor_sim_bridge, "RL_calf_joint"),
     ("configs/a1_sim.toml", lambda d: d.update(robot_id=""), r"a1_sim.toml: robot_id: expected a non-empty name"),
+    # clipped by the CAN bridge in silence until 2026-12-25: the stand's kd 2 beyond a weak actuator's 0.3 x 2^2
+    ("configs/a1_hw.toml", _weak_calf, r"\[stand\] kd 2 on FR_calf_joint: expected <= 1.2, the most its actuator"),
+    # beyond the ±12.5 rad a motor can report (x gear_ratio 2): start-up accepted a saturated reading
+    ("configs/a1_hw.toml", lambda d: d["can"]["motors"]["FR_hip_joint"].update(startup_range_rad=[-7.0, 7.0]),
+     r"FR_hip_joint\] startup_range_rad: \[-7.0, 7.0\] rad is \[-14.00, 14.00\] rad at the motor"),
     # named "a1.toml.ModelSpec.physics_dt_s" until 2026-12-25
     ("configs/robots/a1.toml", lambda d: d["model"].update(physics_dt_s=-0.005),
      r"a1.toml.model: physics_dt_s: expected > 0 s, got -0.005"),
