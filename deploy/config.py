@@ -33,8 +33,8 @@ class StandConfig:
     ramp_s: float = 2.0    # time to ramp from the current pose to the default pose
 
     def __post_init__(self) -> None:
-        if not (0 <= self.kp <= 500 and 0 <= self.kd <= 50 and self.ramp_s > 0):
-            raise ValueError(f"expected 0 <= kp <= 500, 0 <= kd <= 50, ramp_s > 0, got {self}")
+        if not (0 <= self.kp <= 500 and 0 <= self.kd <= 50 and 0 < self.ramp_s <= 30):
+            raise ValueError(f"expected 0 <= kp <= 500, 0 <= kd <= 50, 0 < ramp_s <= 30, got {self}")
 
 
 @dataclass(frozen=True, slots=True)

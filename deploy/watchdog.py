@@ -61,11 +61,13 @@ class WatchdogConfig:
             "fall_predict_min_tilt_deg": 0 <= self.fall_predict_min_tilt_deg <= self.fall_predict_tilt_deg,
             "joint_limit_margin_rad": -0.5 <= self.joint_limit_margin_rad <= 0.5,
             "torque_limit_fraction": 0 < self.torque_limit_fraction <= 1,
-            "torque_saturated_ticks": self.torque_saturated_ticks >= 1,
-            "sensor_timeout_s": self.sensor_timeout_s > 0,
-            "stale_command_s": self.stale_command_s > 0,
-            "max_consecutive_overruns": self.max_consecutive_overruns >= 1,
-            "heartbeat_timeout_s": self.heartbeat_timeout_s > 0,
+            # Upper bounds too: a timeout of minutes turns its rule off in silence, which only `--watchdog off`
+            # may do, in simulation. Half a second blind is 25 ticks at 50 Hz: a robot walking is down by then.
+            "torque_saturated_ticks": 1 <= self.torque_saturated_ticks <= 250,
+            "sensor_timeout_s": 0 < self.sensor_timeout_s <= 0.5,
+            "stale_command_s": 0 < self.stale_command_s <= 0.5,
+            "max_consecutive_overruns": 1 <= self.max_consecutive_overruns <= 50,
+            "heartbeat_timeout_s": 0 < self.heartbeat_timeout_s <= 2.0,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:

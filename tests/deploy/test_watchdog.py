@@ -215,3 +215,10 @@ def test_config_out_of_range_is_refused_naming_the_key():
         WatchdogConfig(tilt_deg=95.0)
     with pytest.raises(ValueError, match="heartbeat_timeout_s"):
         WatchdogConfig(heartbeat_timeout_s=0.0)
+    # accepted until 2026-12-25: a timeout of minutes turns its rule off, which only --watchdog off may do
+    for key in ("sensor_timeout_s", "stale_command_s", "heartbeat_timeout_s"):
+        with pytest.raises(ValueError, match=f"{key}: out of range, got 1000000.0"):
+            WatchdogConfig(**{key: 1e6})
+    for key in ("max_consecutive_overruns", "torque_saturated_ticks"):
+        with pytest.raises(ValueError, match=key):
+            WatchdogConfig(**{key: 10**6})
