@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import os
 import signal
 import sys
 
@@ -61,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     except LocokitError as exc:
         print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:   # whoever read our output stopped (`locokit log info … | head`): as SIGPIPE would end us
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # so the exit's flush does not raise again
+        return 128 + signal.SIGPIPE
 
 
 if __name__ == "__main__":

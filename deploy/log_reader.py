@@ -31,6 +31,11 @@ PER_TICK_FIELDS: dict[str, tuple[str, ...]] = {
     "tick": ("mode", "command"),  # the daemon's per-tick record (logged runs): command after the policy's ranges
 }
 _TEXT_FIELDS = frozenset({"mode"})
+# The length of each array field ("joints": one per joint name); scalar and text fields are not listed.
+_ARRAY_LENGTHS: dict[str, int | str] = {"q": "joints", "dq": "joints", "tau": "joints", "base_quat": 4,
+                                        "base_lin_vel_body": 3, "base_ang_vel_body": 3, "base_pos": 3, "command": 3}
+_NUMBER = frozenset({float, int, type(None)})   # JSON null: a non-finite value on the wire
+_TICK_MAX = 2**62
 
 
 @dataclass(frozen=True, slots=True)
@@ -70,6 +75,20 @@ class TopicStats:
         return (self.count - 1) / span if self.count > 1 and span > 0 else None
 
 
+@dataclass(slots=True)
+class Malformed:
+    """Messages of one topic dropped because they do not decode as that topic's message."""
+
+    count: int = 0
+    first_s: float = 0.0      # log time of the first one
+    first_error: str = ""     # what was wrong with it
+
+    def add(self, log_time: int, error: str) -> None:
+        if not self.count:
+            self.first_s, self.first_error = log_time * 1e-9, error
+        self.count += 1
+
+
 @dataclass(frozen=True, slots=True)
 class RunLog:
     """What one log holds; `joint_names` orders the columns of sensors' q, dq, tau."""
@@ -83,6 +102,14 @@ class RunLog:
     topics: list[TopicStats]
     end: ScanEnd
     other_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    malformed: dict[str, Malformed] = field(default_factory=dict)   # topic -> the messages dropped
+
+    def damage(self) -> list[str]:
+        """What was left out of this log, in words: damaged records skipped, malformed messages dropped."""
+        out = [f"skipped a damaged {s}" for s in self.end.skipped]
+        out += [f"dropped {m.count} malformed {topic} message{'s' if m.count > 1 else ''} (the first at "
+                f"{m.first_s:.3f} s: {m.first_error})" for topic, m in sorted(self.malformed.items())]
+        return out
 
     def topic(self, name: str) -> Series:
         """A per-tick topic; ConfigError naming the file when it holds none of it."""
@@ -94,7 +121,9 @@ class RunLog:
 
 
 class _Collector:
-    """Accumulates one per-tick topic; joint arrays are put in the first frame's joint order."""
+    """Accumulates one per-tick topic; joint arrays are put in the first frame's joint order. A message that is
+    not the topic's (not JSON, a field missing or of the wrong type or length, other joints) is dropped and
+    counted in `malformed`, as the daemon's inboxes drop one on the bus: the rest of the log still reads."""
 
     def __init__(self, topic: str, path: Path) -> None:
         self.topic, self.path = topic, path
@@ -102,29 +131,56 @@ class _Collector:
         self.tick: list[int] = []
         self.cols: dict[str, list[Any]] = {f: [] for f in PER_TICK_FIELDS[topic]}
         self.joint_names: tuple[str, ...] | None = None
+        self.malformed = Malformed()
         self._orders: dict[tuple[str, ...], np.ndarray | None] = {}
 
-    def _order(self, names: tuple[str, ...]) -> np.ndarray | None:
+    def _order(self, names: Any) -> np.ndarray | None:
+        names = tuple(names) if isinstance(names, list) else names
         if names not in self._orders:
+            if not isinstance(names, tuple) or not all(isinstance(n, str) for n in names):
+                raise ValueError(f"joint_names: expected a list of names, got {names!r}")
             if self.joint_names is None:
                 self.joint_names = names
-            if sorted(names) != sorted(self.joint_names):
-                raise DecodeError(f"{self.path} {self.topic}: expected the joints {list(self.joint_names)}, "
-                                  f"got {list(names)}")
+            if sorted(names) != sorted(self.joint_names) or len(set(names)) != len(names):
+                raise ValueError(f"joint_names: expected the joints {list(self.joint_names)}, got {list(names)}")
             index = {j: i for i, j in enumerate(names)}
             order = np.array([index[j] for j in self.joint_names])
             self._orders[names] = None if names == self.joint_names else order
         return self._orders[names]
 
+    def _checked(self, name: str, v: Any, joints: int) -> Any:
+        length = _ARRAY_LENGTHS.get(name)
+        if name in _TEXT_FIELDS:
+            ok = isinstance(v, str)
+        elif length is None:
+            ok = type(v) in _NUMBER
+        else:
+            n = joints if length == "joints" else length
+            ok = type(v) is list and len(v) == n and all(type(x) in _NUMBER for x in v)
+        if not ok:
+            raise ValueError(f"{name}: expected {_expected(name, joints)}, got {_short(v)}")
+        return v
+
     def add(self, log_time: int, payload: memoryview) -> None:
         try:
             d = orjson.loads(payload)
+            if not isinstance(d, dict):
+                raise ValueError(f"expected a JSON object, got {_short(d)}")
             tick = d["tick"]
-            values = [d[f] for f in self.cols]
-        except (orjson.JSONDecodeError, KeyError, TypeError) as exc:
-            raise DecodeError(f"{self.path} {self.topic} message at {log_time * 1e-9:.3f} s: expected a JSON "
-                              f"object with tick and {list(self.cols)}, got an error: {exc!r}") from None
-        order = self._order(tuple(d["joint_names"])) if "joint_names" in d else None
+            if type(tick) is not int or not 0 <= tick < _TICK_MAX:
+                raise ValueError(f"tick: expected an integer >= 0, got {_short(tick)}")
+            order = self._order(d["joint_names"]) if "joint_names" in d else None
+            joints = len(self.joint_names) if "joint_names" in d and self.joint_names else 0
+            values = [self._checked(f, d[f], joints) for f in self.cols]
+        except orjson.JSONDecodeError as exc:
+            self.malformed.add(log_time, f"not JSON ({exc})")
+            return
+        except KeyError as exc:
+            self.malformed.add(log_time, f"missing {exc}")
+            return
+        except ValueError as exc:
+            self.malformed.add(log_time, str(exc))
+            return
         self.t.append(log_time)
         self.tick.append(tick)
         for name, v in zip(self.cols, values, strict=True):
@@ -132,9 +188,29 @@ class _Collector:
 
     def series(self) -> Series:
         # numpy turns JSON null (a non-finite value on the wire) into nan in float arrays
+        t = np.array(self.t, dtype=np.int64)
+        # a writer's clock that stepped back, or a merged file: the arrays are read in log-time order
+        order = None if np.all(np.diff(t) >= 0) else np.argsort(t, kind="stable")
         values = {name: np.array(v, dtype=object if name in _TEXT_FIELDS else np.float64)
                   for name, v in self.cols.items()}
-        return Series(np.array(self.t, dtype=np.int64) * 1e-9, np.array(self.tick, dtype=np.int64), values)
+        tick = np.array(self.tick, dtype=np.int64)
+        if order is not None:
+            t, tick, values = t[order], tick[order], {k: v[order] for k, v in values.items()}
+        return Series(t * 1e-9, tick, values)
+
+
+def _expected(name: str, joints: int) -> str:
+    if name in _TEXT_FIELDS:
+        return "a string"
+    length = _ARRAY_LENGTHS.get(name)
+    if length is None:
+        return "a number"
+    return f"a list of {joints if length == 'joints' else length} numbers"
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _metadata_values(record: Metadata) -> dict[str, Any]:
@@ -164,19 +240,23 @@ def read_run(path: Path | str, *, robot_id: str | None = None, progress: Progres
     other: dict[str, dict[str, str]] = {}
     collectors: dict[tuple[str, str], _Collector] = {}
     event_channels: dict[int, str] = {}
+    bad_events: dict[str, Malformed] = {}       # robot id -> events dropped
     for rec in scan.records():
         if isinstance(rec, RawMessage):
             c = counts.get(rec.channel_id)
             if c is None:
                 counts[rec.channel_id] = [1, rec.log_time, rec.log_time]
-            else:
+            else:   # min and max: log times need not be in order
                 c[0] += 1
-                c[2] = rec.log_time
+                c[1], c[2] = min(c[1], rec.log_time), max(c[2], rec.log_time)
             col = wanted.get(rec.channel_id)
             if col is not None:
                 col.add(rec.log_time, rec.data)
             elif rec.channel_id in event_channels:
-                events.append(LoggedEvent(rec.log_time * 1e-9, _decode_event(path, rec)))
+                try:
+                    events.append(LoggedEvent(rec.log_time * 1e-9, codec.decode(Event, rec.data)))
+                except DecodeError as exc:
+                    bad_events.setdefault(event_channels[rec.channel_id], Malformed()).add(rec.log_time, str(exc))
         elif isinstance(rec, Channel):
             channels[rec.id] = rec
             wanted[rec.id] = None
@@ -199,8 +279,9 @@ def read_run(path: Path | str, *, robot_id: str | None = None, progress: Progres
                 other[rec.name] = dict(rec.metadata)
     robots = sorted({rid for rid, _ in collectors} | set(event_channels.values()))
     if not robots:
+        why = f"; reading stopped: {scan.end.stop_reason}" if scan.end.stop_reason else ""
         raise ConfigError(f"{path}: expected locokit channels (locokit/<robot_id>/<topic>), got "
-                          f"{sorted(ch.topic for ch in channels.values()) or 'no channels'}")
+                          f"{sorted(ch.topic for ch in channels.values()) or 'no channels'}{why}")
     if len(robots) > 1:
         raise ConfigError(f"{path}: holds the robots {robots}; pick one with robot_id")
     rid = robots[0]
@@ -208,14 +289,11 @@ def read_run(path: Path | str, *, robot_id: str | None = None, progress: Progres
     sensors = collectors.get((rid, "sensors"))
     stats = [TopicStats(ch.topic, schemas.get(ch.schema_id, ""), counts[cid][0], counts[cid][1] * 1e-9,
                         counts[cid][2] * 1e-9) for cid, ch in channels.items() if cid in counts]
+    malformed = {topic: col.malformed for (r, topic), col in collectors.items() if r == rid and col.malformed.count}
+    if rid in bad_events:
+        malformed["events"] = bad_events[rid]
+    events.sort(key=lambda e: e.t_s)
     return RunLog(path=path, robot_id=rid, metadata=metadata,
                   joint_names=sensors.joint_names if sensors and sensors.joint_names else (),
                   series=series, events=events, topics=stats, end=scan.end,
-                  other_metadata=other)
-
-
-def _decode_event(path: Path, rec: RawMessage) -> Event:
-    try:
-        return codec.decode(Event, rec.data)
-    except DecodeError as exc:
-        raise DecodeError(f"{path} event at {rec.log_time * 1e-9:.3f} s: {exc}") from None
+                  other_metadata=other, malformed=malformed)

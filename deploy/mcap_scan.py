@@ -6,13 +6,20 @@ top-level records are framed by hand (opcode, length) so that a short last chunk
 the complete records its zstd blocks hold. Records inside a chunk are framed the same way
 rather than through `breakup_chunk`, which builds an object per message and takes about
 twice as long on a 10-minute log (150 000 messages).
+
+A damaged file (flipped bytes, a disk error) is read as far as it can be framed: a chunk whose
+checksum does not match, that does not decompress, or whose records do not parse is skipped
+whole and named in `ScanEnd.skipped` (its messages could be any of them), as is a top-level
+record that does not parse; reading goes on with the next record. A record whose length runs
+past the end of the file ends the scan, as a cut does: nothing after it can be framed.
 """
 
 from __future__ import annotations
 
 import struct
+import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
 from typing import NamedTuple
@@ -53,44 +60,67 @@ class ScanEnd:
     stop_reason: str = ""      # why reading stopped early ('' when complete)
     bytes_read: int = 0        # end of the last top-level record read whole
     total_bytes: int = 0
+    skipped: list[str] = field(default_factory=list)   # damaged records left out, each with where and why
+
+
+class _DamagedRecordError(Exception):
+    """A record that is in the file whole but cannot be read: skipped, with this as the reason."""
+
+
+# What a damaged record's bytes raise while they are taken apart (struct, UTF-8, mcap's readers, zstd, a size
+# field read as a huge allocation).
+_BAD_BYTES = (struct.error, UnicodeDecodeError, ValueError, OverflowError, MemoryError, EOFError, KeyError,
+              IndexError, zstandard.ZstdError)
 
 
 def _read(data: bytes, record_type: type) -> Record:
     return record_type.read(ReadDataStream(BytesIO(data)))
 
 
-def _decompress(compression: str, data: bytes, size: int) -> tuple[bytes, bool]:
+def _decompress(compression: str, data: bytes, size: int, cut: bool) -> tuple[bytes, bool]:
     """The chunk's records and whether they are all there (a cut chunk gives its whole zstd blocks)."""
     if compression == "":
         return data, len(data) == size
     if compression != "zstd":
-        raise ConfigError(f"chunk compression: expected zstd or none (what locokit writes), got {compression!r}")
+        raise _DamagedRecordError(f"its compression {compression!r} is not zstd or none (what locokit writes)")
     try:
         return zstandard.decompress(data, max_output_size=size), True
-    except zstandard.ZstdError:
+    except zstandard.ZstdError as exc:
+        if not cut:   # all its bytes are there, so they are damaged
+            raise _DamagedRecordError(f"it does not decompress ({exc})") from None
         return zstandard.ZstdDecompressor().decompressobj().decompress(data), False
 
 
-def _chunk_records(body: bytes) -> tuple[list[Record], bool]:
-    """The records of one chunk record's body; False when the chunk was cut."""
+def _chunk_records(body: bytes, cut: bool) -> tuple[list[Record], bool]:
+    """The records of one chunk record's body; False when the chunk was cut. Raises _DamagedRecordError for a
+    whole chunk that cannot be read."""
     if len(body) < _CHUNK_HEAD.size:
         return [], False
-    _, _, size, _, name_len = _CHUNK_HEAD.unpack_from(body)
+    _, _, size, crc, name_len = _CHUNK_HEAD.unpack_from(body)
     at = _CHUNK_HEAD.size
+    if len(body) < at + name_len + 8:
+        if cut:
+            return [], False
+        raise _DamagedRecordError(f"its compression name's length {name_len} runs past the chunk")
     compression = body[at:at + name_len].decode()
     at += name_len
-    if len(body) < at + 8:
-        return [], False
     (data_len,) = struct.unpack_from("<Q", body, at)
     data = body[at + 8:at + 8 + data_len]
-    buf, whole = _decompress(compression, data, size)
+    if not cut and len(data) != data_len:
+        raise _DamagedRecordError(f"its data length {data_len} does not fit the chunk")
+    buf, whole = _decompress(compression, data, size, cut)
     whole = whole and len(data) == data_len
+    if whole and crc and zlib.crc32(buf) != crc:   # 0: the writer computed none
+        raise _DamagedRecordError(f"its CRC-32 is {zlib.crc32(buf):#010x}, the chunk says {crc:#010x}")
     out: list[Record] = []
     view, at, end = memoryview(buf), 0, len(buf)
     while at + _RECORD.size <= end:
         opcode, length = _RECORD.unpack_from(buf, at)
         start, stop = at + _RECORD.size, at + _RECORD.size + length
         if stop > end:  # a record cut by the end of what could be decompressed
+            if whole:
+                raise _DamagedRecordError(f"a record at offset {at} inside it claims {length} bytes, past the "
+                                          "chunk's end")
             return out, False
         if opcode == Opcode.MESSAGE:
             out.append(RawMessage(*_MESSAGE.unpack_from(buf, start), view[start + _MESSAGE.size:stop]))
@@ -138,19 +168,29 @@ class McapScan:
                                        "(the writer did not finish)")
                     return
                 opcode, length = _RECORD.unpack(head)
-                body = fh.read(length)
+                # never more than the file holds: a damaged length field must not become a huge allocation
+                body = fh.read(min(length, end.total_bytes - end.bytes_read - _RECORD.size))
                 cut = len(body) < length
                 if opcode == Opcode.DATA_END and not cut:
                     end.complete, end.bytes_read = True, end.bytes_read + _RECORD.size + length
                     return
-                if opcode == Opcode.CHUNK:
-                    records, whole = _chunk_records(body)
-                    yield from records
-                    cut = cut or not whole
-                elif opcode in _TOP_LEVEL and not cut:
-                    yield _read(body, _TOP_LEVEL[opcode])
-                elif opcode == Opcode.MESSAGE and not cut:
-                    yield RawMessage(*_MESSAGE.unpack_from(body), memoryview(body)[_MESSAGE.size:])
+                try:
+                    if opcode == Opcode.CHUNK:
+                        records, whole = _chunk_records(body, cut)
+                        yield from records
+                        cut = cut or not whole
+                    elif opcode in _TOP_LEVEL and not cut:
+                        yield _read(body, _TOP_LEVEL[opcode])
+                    elif opcode == Opcode.MESSAGE and not cut:
+                        yield RawMessage(*_MESSAGE.unpack_from(body), memoryview(body)[_MESSAGE.size:])
+                except (_DamagedRecordError, *_BAD_BYTES) as exc:
+                    why = str(exc) if isinstance(exc, _DamagedRecordError) else f"{type(exc).__name__}: {exc}"
+                    if cut:
+                        end.stop_reason = (f"a damaged {_opcode_name(opcode)} record at byte {end.bytes_read} "
+                                           f"runs past the end of the file ({why})")
+                        return
+                    end.skipped.append(f"{_opcode_name(opcode)} record at byte {end.bytes_read} ({length} bytes): "
+                                       f"{why}")
                 if cut:
                     end.stop_reason = (f"cut inside a {_opcode_name(opcode)} record at byte {end.bytes_read} "
                                        f"({len(body)} of its {length} bytes are in the file)")

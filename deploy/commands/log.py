@@ -38,6 +38,9 @@ def format_info(s: dict) -> str:
     for t in s["topics"]:
         rate = f"{t['rate_hz']:7.2f} Hz" if t["rate_hz"] is not None else "      - Hz"
         lines.append(f"    {t['topic']:<32} {t['count']:>8}  {rate}  {t['schema']}")
+    lines += [f"  skipped a damaged {d}" for d in s["skipped"]]
+    lines += [f"  dropped {m['count']} malformed {topic} message{'s' if m['count'] > 1 else ''} (the first at "
+              f"{m['first_s']:.3f} s: {m['first_error']})" for topic, m in s["malformed"].items()]
     lines.append(f"  events ({len(s['events'])}):")
     lines += [f"    {e['t_s']:8.2f} s  {e['kind']:<8} {e['rule']:<12} {e['detail']}" for e in s["events"]]
     if md["other_records"]:
@@ -53,6 +56,7 @@ def format_recovery(r: dict) -> str:
              f"-> {r['output']}"]
     if r["orphaned"]:
         lines.append(f"  dropped {r['orphaned']} messages whose channel record was lost")
+    lines += [f"  skipped a damaged {d}" for d in r["skipped"]]
     lines += [f"    {topic:<32} {n:>8}" for topic, n in r["topics"].items()]
     return "\n".join(lines)
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import orjson
@@ -77,5 +77,34 @@ def rewrite_log(src: Path, dst: Path, *, shift_ticks: int = 0, extra_events: Ite
         timeline.sort(key=lambda x: x[0])  # stable: a tick's messages keep their order
         for seq, (t, cid, data) in enumerate(timeline):
             w.add_message(channels[cid], log_time=t, data=data, publish_time=t, sequence=seq)
+        w.finish()
+    return dst
+
+
+Mutate = Callable[[str, int, int, bytes], list[tuple[int, bytes]]]
+
+
+def mutated_log(src: Path, dst: Path, mutate: Mutate, *,
+                compression: CompressionType = CompressionType.ZSTD) -> Path:
+    """`src` rewritten message by message: `mutate(topic, index on its topic, log time ns, payload)` gives the
+    (log time, payload) pairs written in its place, in file order (none drops it, several add some)."""
+    with src.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        messages = [(ch, m) for _, ch, m in reader.iter_messages(log_time_order=False)]
+    with dst.open("wb") as out:
+        w = Writer(out, chunk_size=256 * 1024, compression=compression)
+        w.start(profile="", library="locokit-test")
+        schemas = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channels = {cid: w.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0))
+                    for cid, c in summary.channels.items()}
+        for name, data in meta:
+            w.add_metadata(name, data)
+        seen: dict[str, int] = {}
+        for seq, (ch, m) in enumerate(messages):
+            index = seen[ch.topic] = seen.get(ch.topic, -1) + 1
+            for t, data in mutate(ch.topic, index, m.log_time, bytes(m.data)):
+                w.add_message(channels[ch.id], log_time=t, data=data, publish_time=t, sequence=seq)
         w.finish()
     return dst
