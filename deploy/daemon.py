@@ -150,7 +150,10 @@ class Daemon:
         self._operator_inbox = tr.subscribe(self._key["operator"], OperatorRequest, "all")
         # An e-stop does not wait for the next tick: its arrival wakes the loop (real time), which damps at once.
         self._wake = threading.Event()
-        self._mode_inbox.listener = lambda req: self._wake.set() if req.mode == "damp" else None
+        # ...and is latched here too: a flood of requests that overflows the inbox drops its oldest, and the
+        # e-stop must not be among what is lost.
+        self._estop: ModeRequest | None = None
+        self._mode_inbox.listener = self._on_mode_request
         # Heartbeats are stamped on our clock as they arrive, so their age is not rounded up to a tick.
         self._heartbeat_inbox = tr.subscribe(self._key["heartbeat"], Heartbeat, "latest")
         self._heartbeat_inbox.listener = lambda hb: self.gate.heard(hb.source, stack.clock.now())
@@ -193,6 +196,16 @@ class Daemon:
     def malformed_messages(self) -> dict[str, int]:
         """Per input topic, the payloads the daemon's inbox could not decode or refused (a NaN twist), and dropped."""
         return {topic: inbox.malformed for topic, inbox in self._inboxes.items()}
+
+    def overflowed_messages(self) -> dict[str, int]:
+        """Per input topic kept in full (twist, mode, operator, perturbation), the messages dropped, oldest first,
+        because more arrived between two ticks than the inbox holds (bus.transport.ALL_QUEUE_LIMIT)."""
+        return {topic: inbox.overflowed for topic, inbox in self._inboxes.items() if inbox.keep == "all"}
+
+    def _on_mode_request(self, req: ModeRequest) -> None:   # on the delivering thread
+        if req.mode == "damp":
+            self._estop = req
+            self._wake.set()
 
     # -- the loop --------------------------------------------------------------------------
     def run(self, duration_s: float) -> dict[str, Any]:
@@ -384,7 +397,11 @@ class Daemon:
             self._request("walk", "startup: stand ramp done")
 
     def _mode_requests(self, t: float) -> None:
-        for req in self._mode_inbox.take():
+        requests = self._mode_inbox.take()
+        estop, self._estop = self._estop, None
+        if estop is not None and not any(r is estop for r in requests):   # overflowed: it came before them all
+            requests.insert(0, estop)
+        for req in requests:
             source = req.source or "unknown"
             # An e-stop counts from anyone; everything else only from the operator, once one is in charge.
             if req.mode != "damp" and not self.gate.accepts(req.source):

@@ -102,5 +102,6 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
         log_write_s=recorder.record_s if recorder else 0.0,
         realtime_scheduling=realtime, attack=attack or "",
         attack_envelope=dataclasses.asdict(daemon.envelope.counts), malformed_messages=daemon.malformed_messages(),
+        overflowed_messages=daemon.overflowed_messages(),
     )
     return summary

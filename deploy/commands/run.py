@@ -85,6 +85,9 @@ def format_summary(s: dict) -> str:
                      f"{env['rate_limited']} proposals")
     if dropped := {k: n for k, n in s.get("malformed_messages", {}).items() if n}:
         lines.append("  dropped malformed messages: " + ", ".join(f"{k} {n}" for k, n in dropped.items()))
+    if dropped := {k: n for k, n in s.get("overflowed_messages", {}).items() if n}:
+        lines.append("  dropped messages beyond an inbox's limit between two ticks (the oldest): "
+                     + ", ".join(f"{k} {n}" for k, n in dropped.items()))
     if s["log"]:
         lines.append(f"  log: {s['log']} ({s['log_messages']} messages)")
     return "\n".join(lines)

@@ -174,3 +174,23 @@ def test_a_malformed_or_nan_twist_is_counted_and_dropped_and_the_robot_walks_on(
     assert daemon.mode == "walk" and daemon.twist.tolist() == [0.3, 0.0, 0.0]
     assert daemon.malformed_messages() == {"twist": 2, "mode": 0, "operator": 0, "heartbeat": 0, "perturbation": 1,
                                            "attack": 0}
+
+
+def test_an_estop_lost_from_an_overflowing_mode_inbox_is_still_obeyed_and_the_overflow_counted(cfg):
+    # found by fuzzing (2026-12-25): a damp request then 10,000 walk requests before one tick; the inbox kept the
+    # newest 10,000, the damp was dropped in silence and the robot walked on
+    from bus.transport import ALL_QUEUE_LIMIT
+
+    key = topics.key("a1", "mode")
+
+    def flood(daemon, stack, k):
+        if k == 110:
+            stack.transport.publish(key, ModeRequest(t=0.0, tick=k, mode="walk", source="test"))
+        if k == 130:
+            stack.transport.publish(key, ModeRequest(t=0.0, tick=k, mode="damp", source="anyone"))
+            for _ in range(ALL_QUEUE_LIMIT):
+                stack.transport.publish(key, ModeRequest(t=0.0, tick=k, mode="walk", source="test"))
+
+    daemon, _ = _run(cfg, 2.8, before_tick=flood)
+    assert daemon.mode == "damp"
+    assert daemon.overflowed_messages() == {"twist": 0, "mode": 1, "operator": 0, "perturbation": 0}
