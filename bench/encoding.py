@@ -10,9 +10,13 @@ Prints one line per candidate and message, and each candidate's ratio to orjson.
 from __future__ import annotations
 
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # tests.samples, from a fresh clone too
 
 from bus.codec import decode, encode
 from bus.messages import JointCommand, SensorFrame, StateEstimate, Status

@@ -123,12 +123,27 @@ def require(ok: bool, field: str, expected: str, got: Any) -> None:
         raise ValueError(f"{field}: expected {expected}, got {got!r}")
 
 
+def _numbers_only(value: Any) -> bool:
+    """Every element, at any depth, a number or None (JSON null): numpy's float conversion would also take the
+    strings "25" and "1e2" and the booleans true and false."""
+    if isinstance(value, np.ndarray):
+        return value.dtype.kind in "fiu" or (value.dtype.kind == "O" and _numbers_only(value.tolist()))
+    for x in value:
+        if x is None or (isinstance(x, (int, float)) and not isinstance(x, bool)):
+            continue
+        if not (isinstance(x, (list, tuple, np.ndarray)) and _numbers_only(x)):
+            return False
+    return True
+
+
 def _array(shape: Shape) -> Converter:
     def convert(value: Any, where: str) -> np.ndarray:
         if not isinstance(value, (list, tuple, np.ndarray)):
             raise ConfigError(f"{where}: expected an array, got {_describe(value)}")
         try:
             if shape.dtype is np.float64:
+                if not _numbers_only(value):
+                    raise ValueError("elements that are not numbers")
                 arr = np.array(value, dtype=np.float64)  # null -> nan
             else:
                 arr = np.array(value)

@@ -36,6 +36,18 @@ def test_joint_arrays_must_match_joint_names():
         decode(SensorFrame, orjson.dumps(data))
 
 
+@pytest.mark.parametrize("element", ["25", "1e2", True, False, [1.0], {"x": 1}])
+def test_an_array_element_that_is_not_a_number_is_refused(element):
+    # numpy's float conversion took "25" as 25.0 and true as 1.0 (found by fuzzing, 2026-12-25): a scalar "25"
+    # was refused, the same in an array was applied
+    data = orjson.loads(encode(sample_message(SensorFrame)))
+    data["q"][4] = element
+    with pytest.raises(DecodeError, match=r"SensorFrame.q: expected an array of float64.*not numbers|shape"):
+        decode(SensorFrame, orjson.dumps(data))
+    data["q"][4] = None   # null stays what a non-finite number is sent as
+    assert np.isnan(decode(SensorFrame, orjson.dumps(data)).q[4])
+
+
 def test_missing_unknown_and_mistyped_fields_are_named():
     data = orjson.loads(encode(sample_message(Event)))
     with pytest.raises(DecodeError, match="missing required field 'kind'"):
