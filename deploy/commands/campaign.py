@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import shlex
-from pathlib import Path
 from typing import Any
 
 from bus.errors import ConfigError
@@ -63,7 +62,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--shrink", action="store_true", help="bisect the envelope scale in [0, --scale] for the smallest "
                    "that still makes the robot fall (6 steps, --trials each)")
     p.add_argument("--json", type=output_file, help="write the summary and every trial to this JSON file")
-    p.add_argument("--card", type=Path, help="write the result into this adversary card's evaluation section "
+    p.add_argument("--card", type=output_file, help="write the result into this adversary card's evaluation section "
                    "(e.g. configs/adversaries/<name>/CARD.md)")
     return p
 
@@ -95,7 +94,13 @@ def main(argv: list[str]) -> int:
     from attacker.sources import parse_options
 
     args = parser().parse_args(argv)
+    if args.card and args.shrink:   # refused before the trials, not after them
+        raise ConfigError("--card: only for a campaign, not --shrink")
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator)
+    try:
+        cfg.robot.attack.scaled(args.scale)
+    except ValueError as exc:   # the widest envelope the campaign (or --shrink's bisection) would run
+        raise ConfigError(f"--scale {args.scale:g}: {cfg.robot_file} [attack] x {args.scale:g}: {exc}") from None
     settings = CampaignSettings(trials=args.trials, episode_s=args.duration, scale=args.scale, seed=args.seed,
                                 command=args.command, settle_jitter_s=args.settle_jitter,
                                 attack_sees_truth=args.attack_state == "truth", policy_truth=args.policy_truth)
@@ -112,8 +117,6 @@ def main(argv: list[str]) -> int:
     if args.json:
         write_json(args.json, result)
     if args.card:
-        if args.shrink:
-            raise ConfigError("--card: only for a campaign, not --shrink")
         from deploy.training.adversary_export import write_campaign_evaluation
 
         write_campaign_evaluation(args.card, "locokit campaign " + shlex.join(argv), result)

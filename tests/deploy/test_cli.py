@@ -92,6 +92,8 @@ def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
     ("emulate-can", "--imu-rate-hz", "-5"), ("console", "--heartbeat-hz", "inf"), ("train-policy", "--num-envs", "0"),
     ("robustify", "--max-iterations", "0"), ("train-adversary", "--lipschitz", "-1"), ("imu-driver", "--baud", "x"),
     ("campaign", "--json", "/no/such/dir/out.json"), ("run", "--summary-json", "/no/such/dir/s.json"),
+    # a traceback after every trial had run until 2026-12-25
+    ("campaign", "--card", "/no/such/dir/CARD.md"), ("campaign", "--card", "configs"),
 ])
 def test_a_numeric_flag_out_of_range_or_an_output_without_a_folder_is_refused_at_parse(command, flag, value, capsys):
     from deploy.cli import main
@@ -100,6 +102,15 @@ def test_a_numeric_flag_out_of_range_or_an_output_without_a_folder_is_refused_at
         main([command, "--config", "configs/a1_sim.toml", flag, value])
     assert exit_.value.code == 2
     assert f"argument {flag}: " in capsys.readouterr().err
+
+
+def test_a_campaign_scale_beyond_the_envelopes_bounds_is_refused_before_any_trial(capsys):
+    from deploy.cli import main
+
+    # a ValueError traceback from inside the first trial until 2026-12-25 (the A1's 3 degrees x 20 > 45)
+    assert main(["campaign", "--config", "configs/a1_sim.toml", "--attack", "st3", "--scale", "20",
+                 "--trials", "1"]) == 2
+    assert "ConfigError: --scale 20: " in capsys.readouterr().err
 
 
 def test_run_duration_0_stays_allowed_it_checks_a_config_and_exits():
