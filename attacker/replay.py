@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 from mcap.reader import make_reader
+from mcap.writer import MCAP0_MAGIC
 
 from attacker.envelope import AttackVector, EnvelopeConfig
 from attacker.observation import AttackObservation
@@ -25,6 +26,7 @@ from bus.messages import AttackFrame
 from bus.topics import PREFIX
 
 CHANNELS = ("attack", "attack/applied")   # in order of preference
+MAGIC = MCAP0_MAGIC   # how an MCAP file begins and ends
 
 
 def _attack_channels(path: Path) -> dict[str, list[tuple[int, bytes]]]:
@@ -36,10 +38,27 @@ def _attack_channels(path: Path) -> dict[str, list[tuple[int, bytes]]]:
                 parts = channel.topic.split("/", 2)
                 if len(parts) == 3 and parts[0] == PREFIX and parts[2] in CHANNELS:
                     found.setdefault(channel.topic, []).append((message.log_time, bytes(message.data)))
-    except Exception as exc:  # mcap raises its own types for a damaged or cut file
-        raise ConfigError(f"replay log {path}: cannot read it as MCAP ({exc}); a cut log can be repaired with "
-                          "`locokit log recover`") from None
+    except Exception as exc:  # mcap raises its own types for a damaged or cut file, some with no message
+        raise ConfigError(f"replay log {path}: {_unreadable(path, exc)}") from None
     return found
+
+
+def _unreadable(path: Path, exc: Exception) -> str:
+    """Why mcap could not read `path`, in words: its exceptions say little (EndOfFile has no message at all)."""
+    size = path.stat().st_size
+    with path.open("rb") as fh:
+        head = fh.read(len(MAGIC))
+        fh.seek(max(0, size - len(MAGIC)))
+        tail = fh.read(len(MAGIC))
+    if size == 0:
+        return "expected an MCAP log, got an empty file (0 bytes)"
+    if head != MAGIC:
+        return f"not an MCAP file: expected the magic bytes {MAGIC.hex(' ')}, got {head.hex(' ')}"
+    if size < 2 * len(MAGIC) or tail != MAGIC:
+        return (f"expected an MCAP log that ends with its footer, got {size} bytes that end without one: the file "
+                "was cut (its writer did not finish); `locokit log recover` repairs a cut log")
+    return (f"cannot read it as MCAP ({type(exc).__name__}{f': {exc}' if str(exc) else ''}); a damaged log's "
+            "readable part can be saved with `locokit log recover`")
 
 
 def _pick(path: Path, found: dict[str, list], robot_id: str | None) -> str:

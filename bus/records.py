@@ -39,7 +39,7 @@ Converter = Callable[[Any, str], Any]
 _MISSING = dataclasses.MISSING
 
 
-def _describe(value: Any) -> str:
+def describe(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -48,25 +48,25 @@ def _float(value: Any, where: str) -> float:
     if value is None:  # JSON has no NaN: encoders write non-finite numbers as null
         return math.nan
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{where}: expected a number, got {_describe(value)}")
+        raise ConfigError(f"{where}: expected a number, got {describe(value)}")
     return float(value)
 
 
 def _int(value: Any, where: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise ConfigError(f"{where}: expected an integer, got {_describe(value)}")
+        raise ConfigError(f"{where}: expected an integer, got {describe(value)}")
     return value
 
 
 def _bool(value: Any, where: str) -> bool:
     if not isinstance(value, bool):
-        raise ConfigError(f"{where}: expected true or false, got {_describe(value)}")
+        raise ConfigError(f"{where}: expected true or false, got {describe(value)}")
     return value
 
 
 def _str(value: Any, where: str) -> str:
     if not isinstance(value, str):
-        raise ConfigError(f"{where}: expected a string, got {_describe(value)}")
+        raise ConfigError(f"{where}: expected a string, got {describe(value)}")
     return value
 
 
@@ -139,7 +139,7 @@ def _numbers_only(value: Any) -> bool:
 def _array(shape: Shape) -> Converter:
     def convert(value: Any, where: str) -> np.ndarray:
         if not isinstance(value, (list, tuple, np.ndarray)):
-            raise ConfigError(f"{where}: expected an array, got {_describe(value)}")
+            raise ConfigError(f"{where}: expected an array, got {describe(value)}")
         try:
             if shape.dtype is np.float64:
                 if not _numbers_only(value):
@@ -152,7 +152,7 @@ def _array(shape: Shape) -> Converter:
                 arr = arr.astype(shape.dtype)
         except (TypeError, ValueError) as exc:
             raise ConfigError(
-                f"{where}: expected an array of {shape.dtype.__name__}, got {_describe(value)} ({exc})"
+                f"{where}: expected an array of {shape.dtype.__name__}, got {describe(value)} ({exc})"
             ) from None
         return arr
 
@@ -180,7 +180,7 @@ def _converter(hint: Any) -> tuple[Converter, Shape | None]:
 
         def literal(value: Any, where: str) -> Any:
             if value not in choices:
-                raise ConfigError(f"{where}: expected one of {list(choices)}, got {_describe(value)}")
+                raise ConfigError(f"{where}: expected one of {list(choices)}, got {describe(value)}")
             return value
 
         return literal, None
@@ -201,9 +201,9 @@ def _converter(hint: Any) -> tuple[Converter, Shape | None]:
 
         def sequence(value: Any, where: str) -> tuple:
             if not isinstance(value, (list, tuple)):
-                raise ConfigError(f"{where}: expected a list, got {_describe(value)}")
+                raise ConfigError(f"{where}: expected a list, got {describe(value)}")
             if length is not None and len(value) != length:
-                raise ConfigError(f"{where}: expected a list of {length} values, got {_describe(value)}")
+                raise ConfigError(f"{where}: expected a list of {length} values, got {describe(value)}")
             return tuple((items[i] if length else items[0])(v, f"{where}[{i}]") for i, v in enumerate(value))
 
         return sequence, None
@@ -215,7 +215,7 @@ def _converter(hint: Any) -> tuple[Converter, Shape | None]:
 
         def mapping(value: Any, where: str) -> dict:
             if not isinstance(value, Mapping):
-                raise ConfigError(f"{where}: expected a table, got {_describe(value)}")
+                raise ConfigError(f"{where}: expected a table, got {describe(value)}")
             return {_str(k, where): item(v, f"{where}.{k}") for k, v in value.items()}
 
         return mapping, None
@@ -247,7 +247,7 @@ def build(cls: type, data: Any, where: str) -> Any:
     `where` prefixes every error message, e.g. ``"configs/robots/a1.toml [sim]"``.
     """
     if not isinstance(data, Mapping):
-        raise ConfigError(f"{where}: expected a table of fields, got {_describe(data)}")
+        raise ConfigError(f"{where}: expected a table of fields, got {describe(data)}")
     fields = _compiled(cls)
     known = _known(cls)
     unknown = [k for k in data if k not in known]

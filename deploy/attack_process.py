@@ -15,8 +15,11 @@ import numpy as np
 
 from attacker.attack_loop import AttackRunReport, run_attack_loop
 from attacker.sources import adversary_spec, make_source
+from bus.errors import ConfigError
 from deploy.clock import WallClock
 from deploy.config import RunConfig
+
+MAX_RATE_HZ = 1000.0
 
 
 def run_attack(cfg: RunConfig, source: str, *, seed: int = 0, rate_hz: float | None = None,
@@ -26,6 +29,14 @@ def run_attack(cfg: RunConfig, source: str, *, seed: int = 0, rate_hz: float | N
     from bus.zenoh_transport import ZenohTransport
 
     rate_hz = rate_hz if rate_hz is not None else 1.0 / cfg.daemon.control_period_s
+    # The daemon reads the latest frame once a tick; a loop asked for far more misses every deadline and sends
+    # nothing, and a scale whose proposals overflow goes on the wire as null, which the daemon applies as 0.
+    if rate_hz > MAX_RATE_HZ:
+        raise ConfigError(f"--rate-hz {rate_hz:g}: expected at most {MAX_RATE_HZ:g} frames/s (the daemon takes one "
+                          f"a tick, {1.0 / cfg.daemon.control_period_s:g} Hz)")
+    widest = cfg.robot.attack.limits(len(cfg.robot.foot_names)).flat()
+    if not np.all(np.isfinite(widest * scale)):
+        raise ConfigError(f"--scale {scale:g}: the robot's [attack] ranges x scale are not finite numbers")
     if source == "learned" or adversary_spec(source) is not None:
         import torch
 

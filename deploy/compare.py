@@ -19,6 +19,7 @@ from deploy.compare_align import METHODS, Alignment, align_runs, sample_at
 from deploy.compare_metrics import (
     base_metrics,
     continuous_quat,
+    empty_base,
     euler_zyx,
     joint_metrics,
     joints_dtw,
@@ -60,6 +61,16 @@ def _on_a(a: Series, b: Series, fields: tuple[str, ...], shift: ShiftFn, period:
     return a.t_s[idx], va, vb
 
 
+def _check_out_dir(out: Path) -> None:
+    """The report folder, or the nearest of its parents that exists, must be a folder."""
+    for p in (out, *out.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise ConfigError(f"--out {out}: expected a folder for the report (created if missing), got "
+                                  f"{'a file' if p == out else f'{p}, a file, in its path'}")
+            return
+
+
 def _base_channels(s: dict[str, np.ndarray]) -> np.ndarray:
     rpy = np.degrees(euler_zyx(s["base_quat"]))
     return np.column_stack([rpy, s["base_lin_vel_body"][:, :2], s["base_ang_vel_body"][:, 2]])
@@ -69,6 +80,7 @@ def _run_info(run: RunLog) -> dict[str, Any]:
     s = run.topic("sensors")
     return {"path": str(run.path), "robot_id": run.robot_id, "duration_s": float(s.t_s[-1] - s.t_s[0]),
             "sensor_frames": len(s), "complete": run.end.complete, "stop_reason": run.end.stop_reason,
+            "damage": run.damage(),
             "seed": run.metadata.get("seed"), "policy_sha256": run.metadata.get("policy_sha256")}
 
 
@@ -97,8 +109,12 @@ def compare_runs(a_path: Path | str, b_path: Path | str, out_dir: Path | str, *,
     """
     if align not in ALIGN_CHOICES:
         raise ConfigError(f"align: expected one of {list(ALIGN_CHOICES)}, got {align!r}")
+    out = Path(out_dir)
+    _check_out_dir(out)   # before reading: two 10-minute logs take seconds to read
     a = read_run(a_path, progress=progress[0])
     b = read_run(b_path, progress=progress[1])
+    for run in (a, b):
+        run.topic("sensors")   # a log without frames is refused as such, not as one without joints in common
     al = align_runs(a, b, "auto" if align == "windowed" else align, max_shift_s=max_shift_s)
     track = track_lag(a, b, al, window_s=window_s, search_s=search_s) if align == "windowed" else None
     shift: ShiftFn = track.at if track else (lambda t: np.full(np.shape(t), al.shift_s))
@@ -111,7 +127,10 @@ def compare_runs(a_path: Path | str, b_path: Path | str, out_dir: Path | str, *,
     t, ja, jb = _on_a(a.topic("sensors"), b.topic("sensors"), ("q",), shift, al.period_s, cols_b)
     qa, qb = ja["q"][:, cols_a], jb["q"]
     window = max(1, round(dtw_window_s / al.period_s))
-    ts, sa, sb = _on_a(a.topic("state"), b.topic("state"), STATE_FIELDS, shift, al.period_s)
+    # Without a state estimate in both, the base figures are null; the joints still compare.
+    has_state = all(len(run.series.get("state", ())) for run in (a, b))
+    if has_state:
+        ts, sa, sb = _on_a(a.topic("state"), b.topic("state"), STATE_FIELDS, shift, al.period_s)
     metrics: dict[str, Any] = {
         "a": _run_info(a), "b": _run_info(b), "alignment": _alignment_dict(al, track),
         "overlap": {"start_s": float(t[0]), "end_s": float(t[-1]), "duration_s": float(t[-1] - t[0]),
@@ -121,20 +140,20 @@ def compare_runs(a_path: Path | str, b_path: Path | str, out_dir: Path | str, *,
         "joints": joint_metrics(qa, qb, names, window),
         "joints_dtw": joints_dtw(qa, qb, window),
         "dtw_window_samples": window,
-        "base": base_metrics(sa, sb),
+        "base": base_metrics(sa, sb) if has_state else empty_base(),
         "stop": {"a": stop_metrics(a, al.anchor_a_s), "b": stop_metrics(b, al.anchor_a_s + al.shift_s)},
         "tracking": {"a": tracking_metrics(a), "b": tracking_metrics(b)},
         "events": {"a": _events(a), "b": _events(b)},
     }
     stops = [metrics["stop"][k]["trip"] for k in ("a", "b")]
     metrics["stop"]["difference_s"] = stops[1]["time_s"] - stops[0]["time_s"] if all(stops) else None
-    out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     images: list[Path] = []
     if plots:
         labels = (f"A {a.path.name}", f"B {b.path.name}")
-        images = [plot_joints(out, t - al.anchor_a_s, names, qa, qb, labels),
-                  plot_base(out, ts - al.anchor_a_s, _base_channels(sa), _base_channels(sb), labels)]
+        images = [plot_joints(out, t - al.anchor_a_s, names, qa, qb, labels)]
+        if has_state:
+            images.append(plot_base(out, ts - al.anchor_a_s, _base_channels(sa), _base_channels(sb), labels))
         if track:
             images.append(plot_lag(out, track.t_s - al.anchor_a_s, track.shift_s, track.r))
         metrics["plots"] = [p.name for p in images]

@@ -78,14 +78,24 @@ def _grid(run: RunLog, names: list[str], period: float) -> np.ndarray:
     return sample_at(s.t_s, s["q"][:, cols], t, period)
 
 
+def centred(x: np.ndarray) -> np.ndarray:
+    """Columns of x (n, c) minus their mean over the finite samples, non-finite ones 0 (no say in a correlation).
+
+    By hand rather than nanmean, which warns on a column with no finite sample (a joint logged as null).
+    """
+    ok = np.isfinite(x)
+    filled = np.where(ok, x, 0.0)
+    mean = filled.sum(axis=0) / np.maximum(ok.sum(axis=0), 1)
+    return np.where(ok, filled - mean, 0.0)
+
+
 def overlap_r(a: np.ndarray, b: np.ndarray, max_lag: int) -> tuple[np.ndarray, np.ndarray]:
     """Pooled Pearson r of a[i] with b[i + k] over each lag's overlap, for k in -max_lag..max_lag.
 
     a (n_a, c), b (n_b, c) on one sample grid. Returns (lags, r); r is nan where the overlap has
     no variance.
     """
-    a = np.nan_to_num(a - np.nanmean(a, axis=0))
-    b = np.nan_to_num(b - np.nanmean(b, axis=0))
+    a, b = centred(a), centred(b)
     n_a, n_b = len(a), len(b)
     nfft = 1 << int(np.ceil(np.log2(n_a + n_b)))
     cross = np.fft.irfft(np.conj(np.fft.rfft(a, nfft, axis=0)) * np.fft.rfft(b, nfft, axis=0), nfft, axis=0)

@@ -20,6 +20,24 @@ def _f(x: float) -> float | None:
     return x if np.isfinite(x) else None
 
 
+# numpy's nan-aware reductions warn on an all-nan slice (on stderr, every run): a figure with no finite
+# samples is None here instead, which is what metrics.json documents.
+
+def _rms(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return _f(np.sqrt(np.mean(x * x))) if len(x) else None
+
+
+def _max(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return _f(np.max(x)) if len(x) else None
+
+
+def _mean(x: np.ndarray) -> float | None:
+    x = x[np.isfinite(x)]
+    return _f(np.mean(x)) if len(x) else None
+
+
 def joint_metrics(qa: np.ndarray, qb: np.ndarray, names: list[str], dtw_window: int) -> dict[str, dict[str, Any]]:
     """Per joint (columns of qa, qb, both (n, j) rad on one time base): RMSE, MAE, Pearson r, DTW.
 
@@ -33,7 +51,7 @@ def joint_metrics(qa: np.ndarray, qb: np.ndarray, names: list[str], dtw_window: 
         ok = np.isfinite(a) & np.isfinite(b)
         a, b = a[ok], b[ok]
         d = a - b
-        moving = a.std() > MOVING_STD and b.std() > MOVING_STD
+        moving = len(a) > 1 and a.std() > MOVING_STD and b.std() > MOVING_STD
         same = np.array_equal(a, b)  # r is 1 by definition; corrcoef may round it to 0.9999999999999999
         dist = dtw.distance_fast(a, b, window=dtw_window, use_pruning=False) if len(a) else float("nan")
         out[name] = {
@@ -57,8 +75,9 @@ def joints_dtw(qa: np.ndarray, qb: np.ndarray, dtw_window: int) -> float | None:
 
 def quat_angle_rad(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     """Angle of the rotation between orientations (w, x, y, z), rad; exact at zero, unlike acos(|dot|)."""
-    qa = qa / np.linalg.norm(qa, axis=1, keepdims=True)
-    qb = qb / np.linalg.norm(qb, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero quaternion gives nan, skipped by the caller
+        qa = qa / np.linalg.norm(qa, axis=1, keepdims=True)
+        qb = qb / np.linalg.norm(qb, axis=1, keepdims=True)
     w = np.sum(qa * qb, axis=1)  # real part of conj(qa) * qb
     aw, av = qa[:, :1], -qa[:, 1:]
     bw, bv = qb[:, :1], qb[:, 1:]
@@ -75,7 +94,8 @@ def continuous_quat(q: np.ndarray) -> np.ndarray:
 
 def gravity_body(q: np.ndarray) -> np.ndarray:
     """World z expressed in the base frame (R^T e_z) for (w, x, y, z) quaternions: independent of yaw."""
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):  # a zero quaternion gives nan, skipped by the caller
+        q = q / np.linalg.norm(q, axis=1, keepdims=True)
     w, x, y, z = (q[:, i] for i in range(4))
     return np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=1)
 
@@ -92,7 +112,13 @@ def euler_zyx(q: np.ndarray) -> np.ndarray:
 
 
 def _rmse(d: np.ndarray) -> list[float | None]:
-    return [_f(np.sqrt(np.nanmean(d[:, i] ** 2))) for i in range(d.shape[1])]
+    return [_rms(d[:, i]) for i in range(d.shape[1])]
+
+
+def empty_base() -> dict[str, Any]:
+    """base_metrics' figures, all None: what a comparison gives when a log has no state estimate."""
+    return {"orientation_diff_deg": {"rms": None, "max": None}, "tilt_diff_deg": {"rms": None, "max": None},
+            "lin_vel_body_rmse_mps": dict.fromkeys("xyz"), "ang_vel_body_rmse_rad_s": dict.fromkeys("xyz")}
 
 
 def base_metrics(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, Any]:
@@ -102,8 +128,8 @@ def base_metrics(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str
     ga, gb = gravity_body(a["base_quat"]), gravity_body(b["base_quat"])
     tilt = np.degrees(np.arctan2(np.linalg.norm(np.cross(ga, gb), axis=1), np.sum(ga * gb, axis=1)))
     return {
-        "orientation_diff_deg": {"rms": _f(np.sqrt(np.nanmean(angle ** 2))), "max": _f(np.nanmax(angle))},
-        "tilt_diff_deg": {"rms": _f(np.sqrt(np.nanmean(tilt ** 2))), "max": _f(np.nanmax(tilt))},
+        "orientation_diff_deg": {"rms": _rms(angle), "max": _max(angle)},
+        "tilt_diff_deg": {"rms": _rms(tilt), "max": _max(tilt)},
         "lin_vel_body_rmse_mps": dict(zip("xyz", _rmse(a["base_lin_vel_body"] - b["base_lin_vel_body"]),
                                           strict=True)),
         "ang_vel_body_rmse_rad_s": dict(zip("xyz", _rmse(a["base_ang_vel_body"] - b["base_ang_vel_body"]),
@@ -191,5 +217,5 @@ def tracking_metrics(run: RunLog) -> dict[str, Any] | None:
                          state["base_ang_vel_body"][walk, 2]], axis=1)
     names = ("vx_mps", "vy_mps", "wz_rad_s")
     return {"walk_samples": int(walk.sum()), "rmse": dict(zip(names, _rmse(cmd - measured), strict=True)),
-            "mean_command": dict(zip(names, (_f(c) for c in np.nanmean(cmd, axis=0)), strict=True)),
+            "mean_command": dict(zip(names, (_mean(cmd[:, i]) for i in range(3)), strict=True)),
             "command_source": source}

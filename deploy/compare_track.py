@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from bus.errors import ConfigError
-from deploy.compare_align import Alignment, sample_at
+from deploy.compare_align import Alignment, centred, sample_at
 from deploy.log_reader import RunLog
 
 GAIT_BAND_HZ = (0.3, 10.0)  # where the dominant joint frequency is looked for
@@ -67,7 +67,7 @@ def _joints(run: RunLog, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
 
 def dominant_period_s(x: np.ndarray, period_s: float) -> float | None:
     """The period of the strongest frequency in GAIT_BAND_HZ of the pooled joint spectrum; None if nothing moves."""
-    x = np.nan_to_num(x - np.nanmean(x, axis=0))
+    x = centred(x)
     if len(x) < 8 or not np.any(x.std(axis=0) > 1e-9):
         return None
     power = (np.abs(np.fft.rfft(x * np.hanning(len(x))[:, None], axis=0)) ** 2).sum(axis=1)
@@ -107,7 +107,7 @@ def track_lag(a: RunLog, b: RunLog, base: Alignment, *, window_s: float = 2.0, h
         gait = dominant_period_s(xa, period)
         if gait is None:
             raise ConfigError(f"{a.path}: the joints do not move, so there is no gait period to bound the windowed "
-                              "search; give search_s, or use a global alignment")
+                              "search; give --search-s, or align globally (--align auto, events, xcorr or none)")
         search_s = gait / 2
     n_win, n_hop, half = round(window_s / period), max(1, round(hop_s / period)), max(1, round(search_s / period))
     if n_win < 4:

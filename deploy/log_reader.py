@@ -20,6 +20,7 @@ from mcap.records import Channel, Metadata, Schema
 from bus import codec, topics
 from bus.errors import ConfigError, DecodeError
 from bus.messages import Event
+from bus.records import describe
 from deploy.mcap_scan import McapScan, ProgressFn, RawMessage, ScanEnd
 
 # topic -> fields kept (arrays of floats unless named in _TEXT_FIELDS)
@@ -158,17 +159,17 @@ class _Collector:
             n = joints if length == "joints" else length
             ok = type(v) is list and len(v) == n and all(type(x) in _NUMBER for x in v)
         if not ok:
-            raise ValueError(f"{name}: expected {_expected(name, joints)}, got {_short(v)}")
+            raise ValueError(f"{name}: expected {_expected(name, joints)}, got {describe(v)}")
         return v
 
     def add(self, log_time: int, payload: memoryview) -> None:
         try:
             d = orjson.loads(payload)
             if not isinstance(d, dict):
-                raise ValueError(f"expected a JSON object, got {_short(d)}")
+                raise ValueError(f"expected a JSON object, got {describe(d)}")
             tick = d["tick"]
             if type(tick) is not int or not 0 <= tick < _TICK_MAX:
-                raise ValueError(f"tick: expected an integer >= 0, got {_short(tick)}")
+                raise ValueError(f"tick: expected an integer >= 0, got {describe(tick)}")
             order = self._order(d["joint_names"]) if "joint_names" in d else None
             joints = len(self.joint_names) if "joint_names" in d and self.joint_names else 0
             values = [self._checked(f, d[f], joints) for f in self.cols]
@@ -207,10 +208,6 @@ def _expected(name: str, joints: int) -> str:
         return "a number"
     return f"a list of {joints if length == 'joints' else length} numbers"
 
-
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _metadata_values(record: Metadata) -> dict[str, Any]:

@@ -28,10 +28,11 @@ import zstandard
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
 from mcap.records import Attachment, Channel, Header, Metadata, Schema
+from mcap.writer import MCAP0_MAGIC
 
 from bus.errors import ConfigError
 
-MAGIC = b"\x89MCAP0\r\n"
+MAGIC = MCAP0_MAGIC   # how an MCAP file begins and ends
 _RECORD = struct.Struct("<BQ")          # opcode, length
 _MESSAGE = struct.Struct("<HIQQ")       # channel id, sequence, log time, publish time
 _CHUNK_HEAD = struct.Struct("<QQQII")   # start, end, uncompressed size, crc, compression name length

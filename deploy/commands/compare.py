@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from deploy.commands import non_negative_float, positive_float
@@ -46,14 +47,19 @@ def _track_line(tr: dict) -> str:
             f"median {tr['r_median']:.3f}")
 
 
+def _num(v: float | None, spec: str) -> str:
+    """A figure as metrics.json has it: null (or nan) is missing, shown as n/a, never as a zero."""
+    return "n/a" if v is None or math.isnan(v) else format(v, spec)
+
+
 def format_summary(m: dict) -> str:
     al = m["alignment"]
     how = al["base_method"] + (f" on the {al['anchor']} start" if al["anchor"] else "")
     if al.get("track"):
         how = f"windowed re-alignment from {how}"
     joints = m["joints"]
-    rmse = [v["rmse"] for v in joints.values() if v["rmse"] is not None]
-    worst = max(joints, key=lambda j: joints[j]["rmse"] or 0.0) if joints else "-"
+    rmse = {j: v["rmse"] for j, v in joints.items() if v["rmse"] is not None}
+    worst = f"{max(rmse, key=rmse.__getitem__)} {_num(max(rmse.values()), '.4f')}" if rmse else "n/a"
     rs = [v["pearson_r"] for v in joints.values() if v["pearson_r"] is not None]
     base = m["base"]
     lines = [
@@ -61,22 +67,25 @@ def format_summary(m: dict) -> str:
         f"  aligned by {how}: B is {al['shift_s']:+.3f} s ({al['shift_ticks']:+.2f} ticks) from A; "
         f"overlap {m['overlap']['duration_s']:.2f} s, {m['overlap']['samples']} samples",
         *([_track_line(al["track"])] if al.get("track") else []),
-        f"  joints: mean RMSE {sum(rmse) / len(rmse) if rmse else float('nan'):.4f} rad "
-        f"(worst {worst} {joints[worst]['rmse'] or 0.0:.4f}), min r {min(rs) if rs else float('nan'):.4f}, "
-        f"DTW all joints {m['joints_dtw'] or 0.0:.4f} rad",
-        f"  base: orientation diff RMS {base['orientation_diff_deg']['rms'] or 0.0:.3f} deg "
-        f"(max {base['orientation_diff_deg']['max'] or 0.0:.3f}), tilt diff RMS "
-        f"{base['tilt_diff_deg']['rms'] or 0.0:.3f} deg; lin vel RMSE "
-        + " ".join(f"{k} {v or 0.0:.3f}" for k, v in base["lin_vel_body_rmse_mps"].items()) + " m/s",
+        f"  joints: mean RMSE {_num(sum(rmse.values()) / len(rmse) if rmse else None, '.4f')} rad "
+        f"(worst {worst}), min r {_num(min(rs) if rs else None, '.4f')}, "
+        f"DTW all joints {_num(m['joints_dtw'], '.4f')} rad",
+        f"  base: orientation diff RMS {_num(base['orientation_diff_deg']['rms'], '.3f')} deg "
+        f"(max {_num(base['orientation_diff_deg']['max'], '.3f')}), tilt diff RMS "
+        f"{_num(base['tilt_diff_deg']['rms'], '.3f')} deg; lin vel RMSE "
+        + " ".join(f"{k} {_num(v, '.3f')}" for k, v in base["lin_vel_body_rmse_mps"].items()) + " m/s",
     ]
     for k in ("a", "b"):
         trip, fall = m["stop"][k]["trip"], m["stop"][k]["fall"]
-        stop = (f"stop ({trip['rule']}) at {trip['time_s']:+.2f} s, roll rate {trip['roll_rate_rad_s'] or 0.0:+.2f} "
+        stop = (f"stop ({trip['rule']}) at {trip['time_s']:+.2f} s, roll rate {_num(trip['roll_rate_rad_s'], '+.2f')} "
                 "rad/s" if trip else "no stop")
         stop += f"; fall ({fall['rule']}) at {fall['time_s']:+.2f} s" if fall else "; no fall"
         tr = (m["tracking"][k] or {}).get("rmse")
-        track = ("tracking RMSE " + " ".join(f"{c} {v or 0.0:.3f}" for c, v in tr.items())) if tr else "no tracking"
+        track = ("tracking RMSE " + " ".join(f"{c} {_num(v, '.3f')}" for c, v in tr.items())) if tr else "no tracking"
         lines.append(f"  {k.upper()}: {stop}; {track}")
+        if not m[k]["complete"]:
+            lines.append(f"  {k.upper()}: read up to its cut: {m[k]['stop_reason']}")
+        lines += [f"  {k.upper()}: {d}" for d in m[k]["damage"]]
     if "report" in m:
         lines.append(f"  report: {Path(m['out']) / m['report']}")
     return "\n".join(lines)

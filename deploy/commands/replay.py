@@ -7,7 +7,7 @@ from pathlib import Path
 
 from deploy.commands import count
 from deploy.commands.run import format_summary
-from deploy.replay import replay
+from deploy.replay import MAX_GAP_S, replay
 
 
 def parser() -> argparse.ArgumentParser:
@@ -32,5 +32,11 @@ def main(argv: list[str]) -> int:
     summary = replay(args.log, args.out, config=args.config, seed=args.seed)
     if not args.quiet:
         print(f"locokit replay: {summary['inputs']} logged inputs put back, start pose {summary['start_pose']}")
+        if summary["skipped_sensor_frames"]:
+            print(f"  skipped {summary['skipped_sensor_frames']} malformed sensors messages before the first "
+                  "well-formed one (its joint angles are the start pose)")
+        if summary["ignored_end_times"]:
+            print(f"  ignored {summary['ignored_end_times']} status/tick messages whose log times lie over "
+                  f"{MAX_GAP_S:g} s from the rest of the run: they do not set its length")
         print(format_summary(summary))
     return 0

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -196,6 +197,20 @@ def test_replay_falls_back_to_the_applied_channel_and_refuses_a_log_without_atta
         make_source("replay", LIMITS, period_s=PERIOD_S, log=empty)
     with pytest.raises(ConfigError, match=r"log: expected a file, got .*missing.mcap"):
         make_source("replay", LIMITS, period_s=PERIOD_S, log=tmp_path / "missing.mcap")
+
+
+def test_replay_says_what_is_wrong_with_an_unreadable_log(tmp_path):
+    whole = _log(tmp_path / "run.mcap", {"attack": [(t * 0.02, 3.0, True) for t in range(200)]}).read_bytes()
+    cases = {"empty.mcap": (b"", r"got an empty file \(0 bytes\)"),
+             "cut.mcap": (whole[:len(whole) // 2], r"end without one: the file was cut.*locokit log recover"),
+             "magic_only.mcap": (whole[:8], r"got 8 bytes that end without one: the file was cut"),
+             "text.mcap": (b"not a log\n", r"not an MCAP file: expected the magic bytes 89 4d 43 41 50 30 0d 0a, "
+                                           r"got 6e 6f 74 20 61 20 6c 6f")}
+    for name, (data, message) in cases.items():
+        (tmp_path / name).write_bytes(data)
+        with pytest.raises(ConfigError, match=rf"replay log .*{name}: expected |replay log .*{name}: not an") as info:
+            make_source("replay", LIMITS, period_s=PERIOD_S, log=tmp_path / name)
+        assert "()" not in str(info.value) and re.search(message, str(info.value)), (name, str(info.value))
 
 
 def _options_for(name: str, tmp_path) -> dict:

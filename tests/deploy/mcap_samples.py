@@ -81,30 +81,60 @@ def rewrite_log(src: Path, dst: Path, *, shift_ticks: int = 0, extra_events: Ite
     return dst
 
 
+
+Message = tuple[str, int, bytes]   # (topic, log time ns, payload)
+
+
+def edit_log(src: Path, dst: Path, *, metadata: dict[str, str | None] | None = None,
+             messages: Callable[[list[Message]], list[Message]] | None = None,
+             compression: CompressionType = CompressionType.ZSTD) -> Path:
+    """`src` written again to `dst`: the damaged files a fuzzer makes. `metadata`: raw text per field of the
+    `locokit` record (None removes the field); `messages`: takes every message in file order, returns what to
+    write, in the order to write it."""
+    with src.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
+        rows = [(ch.topic, m.log_time, bytes(m.data)) for _, ch, m in reader.iter_messages(log_time_order=False)]
+    if messages is not None:
+        rows = messages(rows)
+    with dst.open("wb") as out:
+        w = Writer(out, chunk_size=256 * 1024, compression=compression)
+        w.start(profile="", library="locokit-test")
+        schemas = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
+        channels = {c.topic: w.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0))
+                    for c in summary.channels.values()}
+        for name, data in meta:
+            if name == "locokit" and metadata:
+                data = {k: v for k, v in {**data, **metadata}.items() if v is not None}
+            w.add_metadata(name, data)
+        for topic in dict.fromkeys(topic for topic, _, _ in rows):
+            if topic not in channels:  # a topic the edit adds: schemaless json, as another sender's would be
+                channels[topic] = w.register_channel(topic, "json", 0)
+        for seq, (topic, t, data) in enumerate(rows):
+            w.add_message(channels[topic], log_time=t, data=data, publish_time=t, sequence=seq)
+        w.finish()
+    return dst
+
+
+def on_topic(name: str) -> Callable[[str], bool]:
+    """A test for `locokit/<robot_id>/<name>` keys."""
+    return lambda topic: topic.split("/", 2)[-1] == name
+
+
 Mutate = Callable[[str, int, int, bytes], list[tuple[int, bytes]]]
 
 
 def mutated_log(src: Path, dst: Path, mutate: Mutate, *,
                 compression: CompressionType = CompressionType.ZSTD) -> Path:
     """`src` rewritten message by message: `mutate(topic, index on its topic, log time ns, payload)` gives the
-    (log time, payload) pairs written in its place, in file order (none drops it, several add some)."""
-    with src.open("rb") as fh:
-        reader = make_reader(fh)
-        summary = reader.get_summary()
-        meta = [(m.name, dict(m.metadata)) for m in reader.iter_metadata()]
-        messages = [(ch, m) for _, ch, m in reader.iter_messages(log_time_order=False)]
-    with dst.open("wb") as out:
-        w = Writer(out, chunk_size=256 * 1024, compression=compression)
-        w.start(profile="", library="locokit-test")
-        schemas = {sid: w.register_schema(s.name, s.encoding, s.data) for sid, s in summary.schemas.items()}
-        channels = {cid: w.register_channel(c.topic, c.message_encoding, schemas.get(c.schema_id, 0))
-                    for cid, c in summary.channels.items()}
-        for name, data in meta:
-            w.add_metadata(name, data)
+    (log time, payload) pairs written in its place (none drops it, several add some)."""
+    def each(rows: list[Message]) -> list[Message]:
         seen: dict[str, int] = {}
-        for seq, (ch, m) in enumerate(messages):
-            index = seen[ch.topic] = seen.get(ch.topic, -1) + 1
-            for t, data in mutate(ch.topic, index, m.log_time, bytes(m.data)):
-                w.add_message(channels[ch.id], log_time=t, data=data, publish_time=t, sequence=seq)
-        w.finish()
-    return dst
+        out: list[Message] = []
+        for topic, t, data in rows:
+            index = seen[topic] = seen.get(topic, -1) + 1
+            out += [(topic, t2, d2) for t2, d2 in mutate(topic, index, t, data)]
+        return out
+
+    return edit_log(src, dst, messages=each, compression=compression)

@@ -202,6 +202,9 @@ def test_malformed_messages_are_counted_and_dropped_and_the_log_still_reads(log,
     assert "dropped 2 malformed sensors messages" in out and "dropped 1 malformed events message" in out
     info = log_info(bad)
     assert info["malformed"]["state"]["count"] == 1 and not undocumented(info, "compare.md")
+    assert cli.main(["compare", str(log), str(bad), "--out", str(tmp_path / "cmp")]) == 0
+    out = capsys.readouterr().out
+    assert "B: dropped 2 malformed sensors messages (the first at" in out and "A: dropped" not in out
 
 
 def test_messages_out_of_log_time_order_are_read_in_order(log, tmp_path):
