@@ -108,7 +108,8 @@ class LearnedAdversary:
 
     def __init__(self, limits: EnvelopeConfig, *, period_s: float, contract: Any = None) -> None:
         if contract is None:
-            raise ValueError("contract: expected the adversary's contract TOML (--adversary FILE)")
+            raise ValueError("contract: expected the adversary's contract TOML (`locokit attack --adversary FILE`; "
+                             "`run` and `campaign` take the contract's path itself as --attack)")
         self.contract = load_adversary_contract(Path(contract))
         c = self.contract
         ticks = 1.0 / (c.rate_hz * period_s)

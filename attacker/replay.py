@@ -84,7 +84,8 @@ class Replay:
     def __init__(self, limits: EnvelopeConfig, *, period_s: float, log: Any = None,
                  robot_id: str | None = None) -> None:
         if log is None:
-            raise ValueError("log: expected the MCAP log to replay (--log FILE)")
+            raise ValueError("log: expected the MCAP log to replay (`locokit attack --log FILE`, `run --attack-set "
+                             "log=FILE`, `campaign --set log=FILE`)")
         path = load_path(log, "log")
         found = _attack_channels(path)
         self.key = _pick(path, found, robot_id)
@@ -101,6 +102,9 @@ class Replay:
         self.times_s = (np.array([r[0] for r in rows], dtype=np.int64) - rows[0][0]) * 1e-9
         # an unarmed frame proposes nothing; a non-finite value stays, for the daemon's envelope to count
         self.values = np.where(np.array(armed)[:, None], np.array(flats), 0.0)
+        if not np.any(np.nan_to_num(self.values, nan=1.0)):   # a campaign of it would report "0 falls" for nothing
+            raise ConfigError(f"replay log {path}: {self.key} holds no armed attack frame with a value ({len(rows)} "
+                              "frames, all unarmed or zero): nothing to replay (was the run attacked?)")
         self.expiry_s = limits.expiry_s
         self.spaces = spaces_of(AttackVector.from_flat(np.nan_to_num(np.abs(self.values)).max(axis=0)))
 

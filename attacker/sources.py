@@ -182,6 +182,8 @@ class _Pushes:
                  full_magnitude: bool) -> None:
         if not interval_s > 0:
             raise ValueError(f"interval_s: expected > 0 s, got {interval_s}")
+        if hold_s == interval_s and not interval_s >= period_s - _EPS_S:   # st2, st3: held to the next push
+            raise ValueError(f"interval_s: expected at least one proposal period ({period_s} s), got {interval_s}")
         # a hold shorter than one proposal period could fall between two proposals and never be sent
         if not period_s - _EPS_S <= hold_s <= interval_s:
             raise ValueError(f"hold_s: expected period_s ({period_s}) <= hold_s <= interval_s ({interval_s}), "

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from bus.errors import ConfigError
 from deploy.commands import add_config_argument, count, non_negative_float, output_file, twist, write_json
 from deploy.config import load_run_config
 from deploy.policy_eval import check_command
@@ -95,6 +96,11 @@ def format_summary(s: dict) -> str:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
+    if args.attack_set and not args.attack:   # options of no source: the run would go unattacked in silence
+        raise ConfigError(f"--attack-set {args.attack_set[0]}: an option of the attack source; give --attack too")
+    if args.attack and args.duration > 0 and args.attack_start >= args.duration:
+        raise ConfigError(f"--attack-start {args.attack_start:g}: expected before the run ends (--duration "
+                          f"{args.duration:g} s); the attack would never be armed")
     cfg = load_run_config(args.config, policy=args.policy, estimator=args.estimator, watchdog=args.watchdog,
                           attack_scale=args.attack_scale)
     from attacker.sources import parse_options

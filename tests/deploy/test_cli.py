@@ -113,6 +113,39 @@ def test_a_campaign_scale_beyond_the_envelopes_bounds_is_refused_before_any_tria
     assert "ConfigError: --scale 20: " in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("argv, message", [
+    # each ran and did nothing, with exit 0, until 2026-12-25 (found by fuzzing)
+    (["attack", "--config", "configs/a1_sim.toml", "--source", "st3", "--rate-hz", "1e9", "--duration", "1"],
+     "--rate-hz 1e+09: expected at most 1000 frames/s"),
+    (["attack", "--config", "configs/a1_sim.toml", "--source", "st3", "--scale", "1e308", "--duration", "1"],
+     "--scale 1e+308: the robot's [attack] ranges x scale are not finite numbers"),
+    (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack-set", "interval_s=1", "--duration", "1"],
+     "--attack-set interval_s=1: an option of the attack source; give --attack too"),
+    (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack", "st2", "--attack-start", "5",
+      "--duration", "1"], "--attack-start 5: expected before the run ends"),
+    # named options that do not exist: st2's hold_s, and --log FILE for campaign (which has none)
+    (["attack", "--config", "configs/a1_sim.toml", "--source", "st2", "--set", "interval_s=0.01", "--duration", "1"],
+     "interval_s: expected at least one proposal period (0.02 s), got 0.01"),
+    (["campaign", "--config", "configs/a1_sim.toml", "--attack", "replay", "--trials", "1"],
+     "`campaign --set log=FILE`"),
+])
+def test_an_attack_that_could_do_nothing_is_refused_before_it_runs(argv, message, capsys):
+    from deploy.cli import main
+
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_replaying_a_log_that_was_not_attacked_is_refused(tmp_path, capsys):
+    from deploy.cli import main
+    from tests.deploy.mcap_samples import lockstep_log
+
+    log = lockstep_log(tmp_path / "calm.mcap", duration_s=1.0)   # only unarmed, all-zero attack/applied frames
+    assert main(["campaign", "--config", "configs/a1_sim.toml", "--attack", "replay", "--set", f"log={log}",
+                 "--trials", "1"]) == 2   # "0 falls" until 2026-12-25
+    assert "holds no armed attack frame with a value" in capsys.readouterr().err
+
+
 def test_run_duration_0_stays_allowed_it_checks_a_config_and_exits():
     # docs/hardware.md's set-up step: `locokit run --config … --duration 0` loads and checks a config
     from deploy.commands.run import parser
