@@ -194,6 +194,8 @@ class McapRecorder:
         self.path = Path(path)
         if not self.path.parent.is_dir():
             raise ConfigError(f"--log {self.path}: no such directory {self.path.parent}")
+        if self.path.is_dir():
+            raise ConfigError(f"--log {self.path}: a folder; expected the log file's name")
         config = orjson.dumps({"path": str(self.path), "robot_id": robot_id, "base_frame": base_frame})
         self._proc = subprocess.Popen([sys.executable, "-m", "deploy.mcap_log", config.decode()],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -261,7 +263,11 @@ class McapRecorder:
             _, err = self._proc.communicate(timeout=5)
         except subprocess.TimeoutExpired:
             return "no answer"
-        return err.decode(errors="replace").strip()[-2000:] or f"exit status {self._proc.returncode}"
+        text = err.decode(errors="replace").strip()
+        if not text:
+            return f"exit status {self._proc.returncode}"
+        last = text.splitlines()[-1]   # a traceback's last line is the error; the frames above are the writer's
+        return last.split(": ", 1)[1] if last.startswith("bus.errors.") and ": " in last else last[-2000:]
 
     def close(self) -> None:
         """Send what is left, let the writer finish the file, and wait for it; safe to call twice."""

@@ -26,3 +26,15 @@ def test_a_malformed_sensor_frame_is_recorded_as_is_and_the_log_goes_on(tmp_path
         topics = [ch.topic for _, ch, _ in make_reader(fh).iter_messages()]
     assert topics.count("locokit/a1/sensors") == 4, "every message is in the file, the malformed ones too"
     assert topics.count("locokit/a1/foxglove/joint_states") == 2, "a Foxglove twin only for the good frames"
+
+
+def test_a_log_path_that_cannot_be_a_file_is_refused_in_one_line_before_the_run(tmp_path, capsys):
+    from deploy.cli import main
+
+    # until 2026-12-25 a folder gave the log writer's whole traceback inside the ConfigError
+    for log, message in ((tmp_path, "a folder; expected the log file's name"),
+                         (tmp_path / "no" / "x.mcap", "no such directory")):
+        assert main(["run", "--config", "configs/a1_sim.toml", "--lockstep", "--duration", "1",
+                     "--log", str(log)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"ConfigError: --log {log}: {message}") and "Traceback" not in err
