@@ -109,6 +109,10 @@ class Stack:
                 log.exception("error while closing %s", close)
 
 
+# Past this many refused requests in one tick, the rest are counted in one event instead of one each.
+REFUSED_EVENTS_PER_TICK = 10
+
+
 class Daemon:
     """Runs the tick loop on a stack until a duration has elapsed on its clock."""
 
@@ -153,6 +157,7 @@ class Daemon:
         # ...and is latched here too: a flood of requests that overflows the inbox drops its oldest, and the
         # e-stop must not be among what is lost.
         self._estop: ModeRequest | None = None
+        self._refused = (-1, 0)   # (tick, refused events in it)
         self._mode_inbox.listener = self._on_mode_request
         # Heartbeats are stamped on our clock as they arrive, so their age is not rounded up to a tick.
         self._heartbeat_inbox = tr.subscribe(self._key["heartbeat"], Heartbeat, "latest")
@@ -373,6 +378,13 @@ class Daemon:
         for req in self._operator_inbox.take():
             self._operator_request(req, t)
         self._mode_requests(t)
+        tick, n = self._refused
+        if tick == self.tick_count and n > REFUSED_EVENTS_PER_TICK:
+            self._refused = (tick, 0)   # the summary itself is not counted
+            self._event(Event(t=t, tick=tick, kind="refused", rule="flood",
+                              detail=f"{n - REFUSED_EVENTS_PER_TICK} more requests refused in this tick, not listed "
+                                     f"(the first {REFUSED_EVENTS_PER_TICK} are)"))
+            self._refused = (tick, REFUSED_EVENTS_PER_TICK + 1)
         for p in self._perturbation_inbox.take():
             if self._apply_wrench is None:
                 if self.stack.publish_inputs:  # in process, and the bridge cannot apply it
@@ -561,6 +573,12 @@ class Daemon:
             self._request("damp", f"trip: {rule}")
 
     def _event(self, event: Event) -> None:
+        if event.kind == "refused":   # a flood of refused requests must not flood the bus, the log and the tick
+            tick, n = self._refused
+            n = n + 1 if tick == event.tick else 1
+            self._refused = (event.tick, n)
+            if n > REFUSED_EVENTS_PER_TICK:
+                return
         log.info("event %s %s %s", event.kind, event.rule, event.detail)
         self.stats.record_event(event)
         self._monitor.publish(self._key["events"], event)

@@ -194,3 +194,20 @@ def test_an_estop_lost_from_an_overflowing_mode_inbox_is_still_obeyed_and_the_ov
     daemon, _ = _run(cfg, 2.8, before_tick=flood)
     assert daemon.mode == "damp"
     assert daemon.overflowed_messages() == {"twist": 0, "mode": 1, "operator": 0, "perturbation": 0}
+
+
+def test_a_flood_of_refused_requests_is_summarised_in_one_event_not_one_each(cfg):
+    # found by fuzzing (2026-12-25): 10,000 refused requests in one tick made 10,000 events, and a 0.25 s tick
+    from bus.messages import OperatorRequest
+    from deploy.daemon import REFUSED_EVENTS_PER_TICK
+
+    def flood(daemon, stack, k):
+        if k == 60:
+            for _ in range(10_000):
+                stack.transport.publish(topics.key("a1", "operator"),
+                                        OperatorRequest(t=0.0, tick=k, action="release", source="nobody"))
+
+    daemon, _ = _run(cfg, 1.5, before_tick=flood)
+    refused = [e for e in daemon.stats.events if e.kind == "refused"]
+    assert len(refused) == REFUSED_EVENTS_PER_TICK + 1 and daemon.mode == "stand"
+    assert refused[-1].rule == "flood" and refused[-1].detail.startswith(f"{10_000 - REFUSED_EVENTS_PER_TICK} more")
