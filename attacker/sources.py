@@ -315,5 +315,5 @@ def load_path(value: Any, name: str) -> Path:
     """An option naming a file: it must exist."""
     path = Path(value)
     if not path.is_file():
-        raise ValueError(f"{name}: expected a file, got {str(path)!r} (not found)")
+        raise ValueError(f"{name}: expected a file, got {str(path)!r} ({'a folder' if path.is_dir() else 'not found'})")
     return path

@@ -128,6 +128,8 @@ def test_a_campaign_scale_beyond_the_envelopes_bounds_is_refused_before_any_tria
      "interval_s: expected at least one proposal period (0.02 s), got 0.01"),
     (["campaign", "--config", "configs/a1_sim.toml", "--attack", "replay", "--trials", "1"],
      "`campaign --set log=FILE`"),
+    (["attack", "--config", "configs/a1_sim.toml", "--source", "replay", "--log", "configs", "--duration", "1"],
+     "log: expected a file, got 'configs' (a folder)"),   # "(not found)" until 2026-12-25
 ])
 def test_an_attack_that_could_do_nothing_is_refused_before_it_runs(argv, message, capsys):
     from deploy.cli import main
