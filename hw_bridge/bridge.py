@@ -42,6 +42,9 @@ STARTUP_REPLY_S = 0.02      # per start-up probe: a slow first answer is not yet
 IMU_WAIT_S = 3.0            # open(): how long to wait for the IMU's first reading
 SEND_LATENCY_SAMPLES = 4096
 LATE_REPLY_S = 0.1          # a reply this much later than a frame given up for lost counts as a duplicate
+# Once open, a reply this far beyond the joint's start-up range (its travel) is no measurement: a corrupt frame
+# or a slipped zero. Wider than the range itself, as a simulated joint presses ~0.1 rad into its soft stops.
+TRAVEL_SLACK_RAD = 0.25
 
 
 def _keep(samples: list[float], value: float) -> None:
@@ -100,6 +103,8 @@ class CanBridge:
         # when a surplus reply shows it was a late reply to an older frame
         self._reset_from = np.full(n, -1, dtype=int)
         self._late_before_poll = np.zeros(n, dtype=bool)   # a surplus reply came in between the last read and this poll
+        self._implausible: list[str] = [""] * n      # since the last read: a reply beyond the joint's travel
+        self._surplus = np.zeros(n, dtype=bool)      # since the last read: more replies than frames owed
         self._frames: dict[str, bytes] = {}           # what read() repeats: the last command of each motor
         self._command_tick = -1
         self._reads = 0
@@ -316,8 +321,13 @@ class CanBridge:
         timeout = self.config.reply_timeout_s
         for i, j in enumerate(self.joint_names):
             if replies[j]:
-                r = replies[j][-1]
-                self._p[i], self._v[i], self._t[i], self._last_reply[i] = r.p, r.v, r.t, r.rx_time
+                # Replies carry no sequence number: with more than were owed, which one answers the poll is not
+                # known, so none of them is taken as the joint's state (once open; the read counts as a miss).
+                self._surplus[i] = self._opened and len(replies[j]) > max(0, int(self._outstanding[i]))
+                plausible = [r for r in replies[j] if not self._opened or self._within_travel(i, r)]
+                if plausible and not self._surplus[i]:
+                    r = plausible[-1]
+                    self._p[i], self._v[i], self._t[i], self._last_reply[i] = r.p, r.v, r.t, r.rx_time
                 self._outstanding[i] -= len(replies[j])
                 sent = self._unanswered[i]
                 for reply in replies[j]:
@@ -327,6 +337,16 @@ class CanBridge:
                             _keep(self.reply_latency_s, late)
                         if late > timeout:
                             self._late_s[i] = late
+
+    def _within_travel(self, i: int, r: Reply) -> bool:
+        q = self._dir[i] * r.p / self._gear[i] + self._offset[i]
+        lo, hi = self._range[i]
+        if lo - TRAVEL_SLACK_RAD <= q <= hi + TRAVEL_SLACK_RAD:
+            return True
+        self._implausible[i] = (f"{self._name(self.joint_names[i])}: a reply at {q:+.3f} rad, more than "
+                                f"{TRAVEL_SLACK_RAD:g} rad beyond its travel [{lo:+.3f}, {hi:+.3f}] rad: not taken "
+                                "as its state (a corrupt reply, or its zero slipped)")
+        return False
 
     def _probe(self) -> list[str]:
         """Ask every motor for its state with exit-motor-mode frames (a no-op in rest mode)."""
@@ -343,7 +363,12 @@ class CanBridge:
             for j in ask:
                 if not replies[j]:
                     self._gave_up_at[self._index(j)] = self._clock()   # asked again: its late reply is no duplicate
+        # a second motor on one id answers each probe twice: its replies come within a start-up wait
+        self.bus.receive(self._clock() + STARTUP_REPLY_S)
+        self._take(self.bus.take_replies())
         problems = [f"{a.bus}: {a.detail}" for a in self.bus.take_anomalies()]
+        problems += [f"{self._name(j)}: {-self._outstanding[i]} more replies than probes (two motors with one id?)"
+                     for i, j in enumerate(self.joint_names) if self._outstanding[i] < 0]
         q = self._joint_q()
         for i, j in enumerate(self.joint_names):
             lo, hi = self._range[i]
@@ -357,12 +382,23 @@ class CanBridge:
         return problems
 
     def _wait_for_imu(self) -> list[str]:
+        """Until the IMU gives a fresh, finite reading: a stale or NaN one is no ground to enable motors on."""
         end = self._clock() + self._imu_wait_s
-        while self._imu.latest() is None:
+        why = "no reading"
+        while True:
+            reading = self._imu.latest()
+            if reading is not None:
+                t_imu, *values = reading
+                age = self._clock() - t_imu
+                if not all(np.all(np.isfinite(v)) for v in values):
+                    why = "only non-finite readings"
+                elif age > self.config.imu.stale_timeout_s:
+                    why = f"only stale readings (the newest {age * 1e3:.0f} ms old)"
+                else:
+                    return []
             if self._clock() > end:
-                return [f"imu ({self.config.imu.source}): no reading within {self._imu_wait_s:g} s"]
+                return [f"imu ({self.config.imu.source}): {why} within {self._imu_wait_s:g} s"]
             time.sleep(0.005)
-        return []
 
     def _poll(self) -> tuple[float, float]:
         """Take what arrived since the last exchange, then ask every motor for its state (a repeat of its last
@@ -400,7 +436,14 @@ class CanBridge:
             late = self._late_s[i]
             self._late_s[i] = 0.0
             answered = bool(replies[j]) and self._outstanding[i] <= 0 and not late
-            if answered and not voided:
+            surplus, self._surplus[i] = self._surplus[i], False
+            if self._implausible[i]:
+                faults.append(self._implausible[i])
+                self._implausible[i] = ""
+            if answered and surplus:
+                pass   # which reply answers the poll is not known: the state stays the last taken, the read neither
+                # answers nor misses, and a duplicate that persists is a fault below
+            elif answered and not voided:
                 self._reset_from[i] = self._misses[i]
                 self._misses[i] = 0
             else:
@@ -427,11 +470,14 @@ class CanBridge:
                     faults.append(f"{self._name(j)}: {-self._outstanding[i]} more replies than frames sent "
                                   "(a duplicated reply: two motors with one id?)")
                 self._outstanding[i] = 0
+        seen: dict[str, int] = {}   # a flood of one anomaly is one fault with its count, not thousands
         for a in self.bus.take_anomalies():
             if a.kind == "malformed":
                 continue   # counted and dropped; the motor's missing reply is what trips, if it persists
             where = self._name(a.joint) if a.joint else f"bus {a.bus}"
-            faults.append(f"{where}: {a.detail}")
+            text = f"{where}: {a.detail}"
+            seen[text] = seen.get(text, 0) + 1
+        faults += [text if n == 1 else f"{text} (x{n})" for text, n in seen.items()]
         return faults
 
     def _damp_once(self) -> None:

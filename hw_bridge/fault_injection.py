@@ -68,4 +68,7 @@ def parse_fault(text: str, joints: tuple[str, ...], buses: tuple[str, ...]) -> I
         param = DEFAULT_DELAY_MS
     if kind == "delay" and not param > 0:
         raise ConfigError(f"--fault {text!r}: the delay expected > 0 ms, got {param}")
+    if kind == "wrong_id" and not math.isnan(param) and not (param == int(param) and 0 <= param <= 255):
+        # the reply's first byte: anything else crashed the emulator at the first reply
+        raise ConfigError(f"--fault {text!r}: the id expected an integer 0..255, got {m['param']}")
     return InjectedFault(kind, target, start, duration, param)

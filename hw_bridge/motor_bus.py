@@ -14,6 +14,8 @@ first byte. A frame on a configured motor's own id is a command (our own, looped
 from __future__ import annotations
 
 import contextlib
+import math
+import os
 import select
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -28,6 +30,7 @@ CAN_ERR_BUSERROR = 0x80
 # Interfaces that set their bitrate outside python-can (socketcan: `ip link`) or have none (virtual, udp).
 NO_BITRATE_ARGUMENT = ("socketcan", "virtual", "udp_multicast")
 POLL_SLEEP_S = 50e-6      # between polls of buses without a file descriptor (virtual, in-process tests)
+MAX_FRAMES_PER_POLL = 256  # frames taken from one bus per poll; a tick's exchange is a few per motor
 
 
 def frame_bits(n_bytes: int) -> int:
@@ -161,7 +164,9 @@ class MotorBus:
                     self._buses[bus_name].send(msg, timeout=0.001)
                     c.sent += 1
                     c.sent_bits += frame_bits(len(data))
-                except can.CanError as exc:
+                # python-can's interfaces raise CanError; others may raise what their socket or driver does. As
+                # for receiving, it is a bus fault, and the other buses still get their frames.
+                except (can.CanError, OSError, ValueError, RuntimeError) as exc:
                     c.send_errors += 1
                     self.anomalies.append(Anomaly(bus_name, "send_error", f"sending to {joint} (id {m.can_id}) "
                                                   f"failed: {type(exc).__name__}: {exc}", joint))
@@ -174,7 +179,7 @@ class MotorBus:
         wanted = dict.fromkeys(waiting, 1) if counts is None else counts
         owed = {j: n - len(self.replies[j]) for j, n in wanted.items() if n > len(self.replies[j])}
         while True:
-            got = self._poll_once(owed)
+            got = self._poll_once(owed, deadline)
             if not owed:
                 return
             remaining = deadline - self.clock()
@@ -184,9 +189,11 @@ class MotorBus:
                 self._wait(remaining)
 
     def drain(self) -> None:
-        """Take whatever has arrived, without waiting."""
-        while self._poll_once({}):
-            pass
+        """Take whatever has arrived, without waiting (up to a bound: a bus that never goes quiet is not waited
+        out here; what it sends is counted as it is taken)."""
+        for _ in range(4):
+            if not self._poll_once({}):
+                return
 
     def take_replies(self) -> dict[str, list[Reply]]:
         out = self.replies
@@ -199,14 +206,25 @@ class MotorBus:
 
     def _wait(self, remaining: float) -> None:
         if self._fds:
-            select.select(list(self._fds), [], [], remaining)
-        else:
-            time.sleep(min(POLL_SLEEP_S, remaining))
+            try:
+                select.select(list(self._fds), [], [], remaining)
+                return
+            except (OSError, ValueError):   # a bus closed under us (udp_multicast): name it, and stop selecting
+                for fd, name in self._fds.items():
+                    try:
+                        os.fstat(fd)
+                    except OSError as exc:
+                        self.counters[name].error_frames += 1
+                        self.anomalies.append(Anomaly(name, "error_frame", f"its socket is gone ({exc})"))
+                self._fds = None
+        time.sleep(min(POLL_SLEEP_S, remaining))
 
-    def _poll_once(self, waiting: dict[str, int]) -> bool:
+    def _poll_once(self, waiting: dict[str, int], deadline: float = math.inf) -> bool:
         got = False
         for name, bus in self._buses.items():
-            while True:
+            for _ in range(MAX_FRAMES_PER_POLL):   # a babbling node must not hold the read past its deadline
+                if self.clock() > deadline:
+                    break
                 try:
                     msg = bus.recv(timeout=0)
                 except Exception as exc:  # a bus that fails to read is a bus fault, never a crash of the loop

@@ -252,3 +252,119 @@ def test_a_reply_is_stamped_when_it_arrived_not_when_the_host_read_it():
     finally:
         motor.shutdown()
         bus.close()
+
+
+# Found by fuzzing the bridge's inputs (2026-12-25); each was accepted in silence or escaped as an exception.
+
+def _inject(rig, bus: str, data: bytes) -> None:
+    """A frame on `bus` to the host, as a motor (or a node on the bus) would send it."""
+    import can
+
+    b = rig.cfg.can.buses[bus]
+    with can.Bus(interface="virtual", channel=b.channel) as node:
+        node.send(can.Message(arbitration_id=b.host_id, data=data, is_extended_id=False))
+
+
+def _walking(rig, ticks: int = 5):
+    rig.bridge.open()
+    rig.bridge.activate()
+    for k in range(ticks):
+        assert rig.bridge.read().bridge_fault == ""
+        rig.bridge.write(_command(rig, k))
+        time.sleep(rig.cfg.daemon.control_period_s)
+
+
+def test_a_reply_far_beyond_the_joints_travel_is_a_fault_and_not_taken_as_its_state(rig):
+    from hw_bridge.mit_codec import pack_reply
+
+    _walking(rig)
+    i = rig.cfg.robot.joint_names.index("FR_hip_joint")
+    before = rig.bridge.read().q[i]
+    limits = rig.cfg.can.limits("FR_hip_joint")
+    _inject(rig, "leg_fr", pack_reply(limits, 1, limits.p_max, 0.0, 0.0))   # saturated: -6.25 rad at the joint
+    frame = rig.bridge.read()
+    # taken as the hip's angle, with no fault, and the stand's spring aimed past its stop, until now
+    assert "FR_hip_joint (bus leg_fr, id 1): a reply at -6.250 rad, more than 0.25 rad beyond its travel" in \
+        frame.bridge_fault
+    assert abs(frame.q[i] - before) < 0.05 and rig.bridge.latched
+
+
+def test_a_surplus_reply_is_not_taken_as_the_joints_state(rig):
+    from hw_bridge.mit_codec import pack_reply
+
+    _walking(rig)
+    i = rig.cfg.robot.joint_names.index("FR_hip_joint")
+    before = rig.bridge.read().q[i]
+    limits = rig.cfg.can.limits("FR_hip_joint")
+    motor = rig.cfg.can.motors["FR_hip_joint"]
+    p = motor.direction * (before + 0.5 - motor.zero_offset_rad) * motor.gear_ratio   # +0.5 rad: within travel
+    rig.bridge.write(_command(rig, 99))
+    rig.bridge.prefetch(wait_s=0.05)   # the poll's replies are in; then one more arrives, after them
+    _inject(rig, "leg_fr", pack_reply(limits, 1, p, 0.0, 0.0))
+    frame = rig.bridge.read()
+    assert abs(frame.q[i] - before) < 0.05   # the extra reply was the measurement (+0.5 rad) until now
+
+
+def test_a_flood_of_frames_is_one_counted_fault_and_the_read_keeps_its_deadline(rig):
+    import can
+
+    _walking(rig)
+    b = rig.cfg.can.buses["leg_fr"]
+    with can.Bus(interface="virtual", channel=b.channel) as node:
+        for _ in range(10_000):
+            node.send(can.Message(arbitration_id=0x7A, data=b"\x00" * 8, is_extended_id=False))
+    t0 = time.monotonic()
+    fault = rig.bridge.read().bridge_fault
+    assert time.monotonic() - t0 < 0.5
+    # 10,000 copies of one message, 810 kB of fault text, until now
+    assert len(fault) < 2000 and "a frame from unexpected standard id 0x7a" in fault and "(x" in fault
+
+
+@pytest.mark.parametrize("age_s, quat, why", [(1.0, [1.0, 0, 0, 0], r"only stale readings \(the newest \d+ ms old\)"),
+                                             (0.0, [np.nan, 0, 0, 0], "only non-finite readings")])
+def test_a_stale_or_non_finite_imu_reading_refuses_start_up(age_s, quat, why):
+    from hw_bridge.emulator import CanEmulator
+
+    cfg = virtual_config()
+    emulator = CanEmulator(cfg).start()   # publishes its IMU nowhere: the one reading is the test's
+    imu = ManualImu(clock=lambda: time.monotonic() - age_s)
+    imu.put(np.array(quat), np.zeros(3), np.array([0, 0, 9.81]))
+    bridge = make_bridge(cfg, imu, imu_wait_s=0.2)
+    try:
+        with pytest.raises(BridgeError, match=rf"imu \(bus\): {why} within 0.2 s"):
+            bridge.open()   # opened, and enabled every motor, until now
+        assert sum(fw.entered for fw in emulator.firmware.values()) == 0
+    finally:
+        emulator.stop()
+
+
+def test_two_motors_on_one_id_refuse_start_up():
+    rig = Rig(faults=[InjectedFault("duplicate", "FR_hip_joint")])
+    try:
+        with pytest.raises(BridgeError, match=r"FR_hip_joint \(bus leg_fr, id 1\): \d+ more replies than probes"):
+            rig.bridge.open()   # opened, and enabled every motor, until now
+        assert sum(fw.entered for fw in rig.emulator.firmware.values()) == 0
+    finally:
+        rig.emulator.stop()
+
+
+def test_a_socket_closed_under_the_bus_is_a_fault_of_that_bus_not_an_exception():
+    import socket
+
+    from hw_bridge.motor_bus import MotorBus
+
+    bus = MotorBus(virtual_config().can)
+    sock = socket.socket()
+    fd = sock.fileno()
+    sock.close()   # as udp_multicast's socket is after its bus's shutdown(): select() raised EBADF out of read()
+    bus._fds = {fd: "leg_fr"}
+    bus._wait(0.001)
+    assert [(a.bus, a.kind) for a in bus.take_anomalies()] == [("leg_fr", "error_frame")]
+
+
+def test_an_emulator_wrong_id_fault_outside_a_byte_is_refused():
+    from hw_bridge.fault_injection import parse_fault
+
+    for bad in ("300", "-1", "2.7"):   # crashed the emulator at its first reply, or truncated, until now
+        with pytest.raises(ConfigError, match=r"the id expected an integer 0\.\.255"):
+            parse_fault(f"wrong_id:FR_calf_joint={bad}", ("FR_calf_joint",), ("leg_fr",))
