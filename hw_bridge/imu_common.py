@@ -32,6 +32,7 @@ class ImuStats:
     discarded_bytes: int     # bytes skipped while looking for a packet start (serial only)
     lost: int                # samples missing from the sender's sequence (bus only)
     nonfinite: int           # samples with a NaN or infinite value (passed on: the watchdog trips on them)
+    quat_invalid: int        # quaternions the device itself flagged invalid, ignored (serial only)
     io_errors: int           # failures of the port itself (serial only; it is reopened)
     age_s: float             # since the newest sample arrived (inf: none yet)
     stale: bool              # age_s above the source's stale timeout

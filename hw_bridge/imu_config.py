@@ -59,17 +59,24 @@ def load_imu_config(table: Any, where: str) -> ImuConfig:
     return build(ImuConfig, table, where)
 
 
-def imu_config_from(doc: Mapping[str, Any], where: str) -> ImuConfig:
-    """The `[can.imu]` or `[imu]` table of a run config (exactly one of them)."""
+def imu_table(doc: Mapping[str, Any], where: str) -> str:
+    """Which table of a run config holds the IMU: "imu" or "can.imu" (ConfigError if both or neither)."""
     can = doc.get("can")
     nested = isinstance(can, Mapping) and "imu" in can
     if nested and "imu" in doc:
         raise ConfigError(f"{where}: expected one IMU table, got both [imu] and [can.imu]")
     if nested:
-        return load_imu_config(can["imu"], f"{where} [can.imu]")
+        return "can.imu"
     if "imu" in doc:
-        return load_imu_config(doc["imu"], f"{where} [imu]")
+        return "imu"
     raise ConfigError(f"{where}: missing required section [imu] (or [can.imu])")
+
+
+def imu_config_from(doc: Mapping[str, Any], where: str) -> ImuConfig:
+    """The `[can.imu]` or `[imu]` table of a run config (exactly one of them)."""
+    table = imu_table(doc, where)
+    data = doc["can"]["imu"] if table == "can.imu" else doc["imu"]
+    return load_imu_config(data, f"{where} [{table}]")
 
 
 def resolve_imu_source(source: str) -> type:

@@ -274,6 +274,8 @@ class MipAssembler:
             return None
         if data.quat_invalid:
             self.quat_invalid += 1
+            self.last_error = ("attitude quaternion (0x82, 0x03) flagged invalid by the device (its estimation "
+                               "filter is not running): ignored, so the samples go stale")
         if data.quat is not None:
             norm = float(np.linalg.norm(data.quat))
             if math.isfinite(norm) and abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
@@ -318,7 +320,7 @@ class SerialImu(NewestReading):
         self._read_timeout_s = read_timeout_s
         self._reopen_s = reopen_s
         self.io_errors = 0
-        self._io_error = ""
+        self._last_error = ""   # the newest refusal, whoever refused: the port, the parser or the assembler
         self._received = 0
         # Called with each new reading on the reader thread (locokit imu-driver publishes from it).
         self.listener: Callable[[Reading], None] | None = None
@@ -338,17 +340,24 @@ class SerialImu(NewestReading):
 
     def stats(self) -> ImuStats:
         p, a = self._parser, self._assembler
-        errors = [e for e in (self._io_error, a.last_error, p.last_error) if e]
         age = self._latest.age_s()
         return ImuStats(source=f"mip:{self.port}", received=self._received, malformed=p.malformed + a.malformed,
                         checksum_errors=p.checksum_errors, discarded_bytes=p.discarded_bytes, lost=0,
-                        nonfinite=a.nonfinite, io_errors=self.io_errors, age_s=age,
-                        stale=age > self._latest.stale_timeout_s, last_error=errors[0] if errors else "")
+                        nonfinite=a.nonfinite, quat_invalid=a.quat_invalid, io_errors=self.io_errors, age_s=age,
+                        stale=age > self._latest.stale_timeout_s, last_error=self._last_error)
 
     def feed(self, data: bytes, t: float) -> None:
         """Parse bytes that arrived at `t` (the reader thread's step; also for tests without a port)."""
-        for packet in self._parser.feed(data):
-            reading = self._assembler.packet(packet, t)
+        p, a = self._parser, self._assembler
+        refused = p.checksum_errors + p.malformed
+        packets = p.feed(data)
+        if p.checksum_errors + p.malformed > refused:
+            self._last_error = p.last_error
+        for packet in packets:
+            refused = a.malformed + a.quat_invalid
+            reading = a.packet(packet, t)
+            if a.malformed + a.quat_invalid > refused:
+                self._last_error = a.last_error
             if reading is not None:
                 self._latest.put(reading)
                 self._received += 1
@@ -371,7 +380,7 @@ class SerialImu(NewestReading):
                 if self._stop.is_set():
                     break
                 self.io_errors += 1
-                self._io_error = f"{type(exc).__name__}: {exc}"
+                self._last_error = f"{type(exc).__name__}: {exc}"
                 if self.io_errors <= 10 or self.io_errors % 100 == 0:
                     log.warning("IMU serial port %s failed (#%d): %s", self.port, self.io_errors, exc)
                 _close_quietly(port)

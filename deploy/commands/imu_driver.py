@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from deploy.commands import add_config_argument, positive_float, positive_int
 from deploy.imu_driver import driver_settings, run_imu_driver
@@ -15,7 +16,8 @@ def parser() -> argparse.ArgumentParser:
         "converted to the base frame by the config's mounting, as ImuSample on locokit/<robot_id>/imu over Zenoh. "
         "The IMU table is the run config's [imu] (or [can.imu]); the session is [bus.imu_driver], else a peer "
         "that connects to the daemon. A hardware bridge reads it with [imu] source = \"bus\". See docs/imu.md; "
-        "`python -m hw_bridge.imu_emulated --pty` is a device to try it on.",
+        "`python -m hw_bridge.imu_emulated --pty` is a device to try it on. Exits 1 if the run published no "
+        "samples or had no fresh one for more than half of it.",
     )
     add_config_argument(p)
     p.add_argument("--port", help="serial device or pyserial URL (default: [imu].port)")
@@ -32,7 +34,11 @@ def main(argv: list[str]) -> int:
     with ZenohTransport(session) as transport:
         r = run_imu_driver(cfg, transport, robot_id, duration_s=args.duration)
     s = r["stats"]
-    print(f"locokit imu-driver: {r['published']} samples to {r['key']} in {r['duration_s']:.1f} s; "
-          f"checksum errors {s['checksum_errors']}, malformed {s['malformed']}, bytes skipped "
-          f"{s['discarded_bytes']}, port errors {s['io_errors']}")
+    print(f"locokit imu-driver: {r['published']} samples to {r['key']} in {r['duration_s']:.1f} s; dropped "
+          f"non-finite {r['nonfinite']}, stale {r['stale']}; none fresh for {r['silent_s']:.1f} s; checksum "
+          f"errors {s['checksum_errors']}, malformed {s['malformed']}, quaternion flagged invalid "
+          f"{s['quat_invalid']}, bytes skipped {s['discarded_bytes']}, port errors {s['io_errors']}", flush=True)
+    if r["failure"]:
+        print(f"locokit imu-driver: failed: {r['failure']}", file=sys.stderr)
+        return 1
     return 0

@@ -88,6 +88,43 @@ def test_sequence_gaps_count_lost_samples_and_a_restart_is_accepted():
         assert (imu.stats().lost, imu.restarts, imu.stats().received) == (2, 1, 6)
 
 
+def test_a_refused_sample_is_counted_once_as_refused_not_also_as_lost():
+    with InProcessTransport() as bus, BusImu(bus, "a1") as imu:
+        bus.publish(KEY, sample(1))
+        bus.publish(KEY, sample(2, quat=np.array([2.0, 0.0, 0.0, 0.0])))
+        bus.publish(KEY, sample(3))
+        stats = imu.stats()
+        assert (stats.malformed, stats.lost, stats.received, imu.restarts) == (1, 0, 2, 0)
+
+
+def test_a_repeated_seq_is_a_dropped_duplicate_not_a_restart():
+    with InProcessTransport() as bus, BusImu(bus, "a1") as imu:
+        for seq in (1, 2, 2, 3):
+            bus.publish(KEY, sample(seq))
+        assert (imu.duplicates, imu.restarts, imu.stats().lost, imu.stats().received) == (1, 0, 0, 3)
+
+
+def test_a_seq_jump_no_sender_could_make_is_a_restart_not_lost_samples():
+    clock = FakeClock()
+    with InProcessTransport() as bus, BusImu(bus, "a1", clock=clock) as imu:
+        bus.publish(KEY, sample(1))
+        bus.publish(KEY, sample(2**62))
+        assert (imu.stats().lost, imu.restarts) == (0, 1)
+        clock.t += 1.0                 # a second away: up to 10 kHz x 1 s (+ slack) may have been lost
+        bus.publish(KEY, sample(2**62 + 5001))
+        assert (imu.stats().lost, imu.restarts, imu.stats().received) == (5000, 1, 3)
+
+
+def test_last_error_is_the_newest_refusal_whoever_refused_it():
+    with InProcessTransport() as bus, BusImu(bus, "a1") as imu:
+        bus.publish(KEY, sample(1, quat=np.array([2.0, 0.0, 0.0, 0.0])))
+        assert "not a rotation" in imu.stats().last_error
+        bus.publish_payload(KEY, b"not json")
+        assert "not valid JSON" in imu.stats().last_error
+        bus.publish(KEY, sample(2, quat=np.array([0.0, 0.0, 0.0, 0.0])))
+        assert "seq 2: quaternion of norm 0.0000" in imu.stats().last_error
+
+
 def test_a_slightly_unnormalised_quaternion_is_normalised():
     with InProcessTransport() as bus, BusImu(bus, "a1") as imu:
         bus.publish(KEY, sample(1, quat=np.array([1.004, 0.0, 0.0, 0.0])))

@@ -159,7 +159,7 @@ def test_filter_quaternion_is_used_and_an_invalid_one_ignored():
     accel_gyro = encode_imu_packet(np.array([0.0, 0.0, -1.0]), np.zeros(3))
     assert assembler.packet(parser.feed(accel_gyro)[0], 1.0) is None           # no quaternion yet
     assert assembler.packet(parser.feed(encode_filter_quaternion(np.array([1, 0, 0, 0]), valid=False))[0], 1.0) is None
-    assert assembler.quat_invalid == 1
+    assert assembler.quat_invalid == 1 and "flagged invalid" in assembler.last_error
     assembler.packet(parser.feed(encode_filter_quaternion(np.array([1, 0, 0, 0])))[0], 1.01)
     t, quat, _, _ = assembler.packet(parser.feed(accel_gyro)[0], 1.02)
     assert t == 1.01 and same_rotation(quat, np.array([1.0, 0, 0, 0]))

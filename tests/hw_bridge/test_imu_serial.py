@@ -12,7 +12,7 @@ import serial
 
 from bus.errors import BridgeError
 from hw_bridge.imu_emulated import EmulatedMipImu, PtyPair, main, rocking, still
-from hw_bridge.imu_mip import MipFrames, SerialImu, encode_imu_packet
+from hw_bridge.imu_mip import MipFrames, SerialImu, encode_filter_quaternion, encode_imu_packet
 
 DEADLINE_S = 5.0
 FLOAT32 = 1e-6   # MIP sends float32
@@ -82,6 +82,37 @@ def test_serial_imu_on_pyserial_loop_url():
         _, _, gyro, accel = imu.latest()
         np.testing.assert_allclose(gyro, [0.0, 0.0, -0.5])       # about NED down = minus about z up
         np.testing.assert_allclose(accel, [0.0, 0.0, 9.80665])
+
+
+class SilentPort:
+    """A port that never has bytes: the test feeds SerialImu directly."""
+
+    in_waiting = 0
+
+    def read(self, n: int) -> bytes:
+        time.sleep(0.01)
+        return b""
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_quaternion_the_device_flags_invalid_shows_in_stats_and_is_the_newest_error():
+    level = np.array([1.0, 0.0, 0.0, 0.0])
+    accel_gyro = encode_imu_packet(np.array([0.0, 0.0, -1.0]), np.zeros(3))
+    corrupt = bytearray(accel_gyro)
+    corrupt[-1] ^= 0xFF
+    with SerialImu("fake", open_port=lambda *_: SilentPort()) as imu:
+        imu.feed(encode_filter_quaternion(level) + accel_gyro, 1.0)
+        imu.feed(bytes(corrupt), 1.01)
+        assert "checksum" in imu.stats().last_error
+        imu.feed(encode_filter_quaternion(level, valid=False) + accel_gyro, 1.02)
+        stats = imu.stats()
+        assert (stats.quat_invalid, stats.received, stats.malformed) == (1, 2, 0)
+        assert "flagged invalid by the device" in stats.last_error     # newer than the checksum failure
+        assert imu.latest()[0] == 1.0                                  # the orientation's age: going stale
+        imu.feed(bytes(corrupt), 1.03)
+        assert "checksum" in imu.stats().last_error
 
 
 def test_a_port_that_cannot_open_names_itself():
