@@ -291,6 +291,10 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
     if not (period >= dt and abs(period / dt - round(period / dt)) < 1e-6):
         raise ConfigError(f"{path} [daemon] control_period_s: expected a whole number (>= 1) of the robot's physics "
                           f"steps ({robot_file} model.physics_dt_s = {dt:g} s), got {period:g} s")
+    max_dt = robot.estimator.health.max_dt_s
+    if max_dt < period:   # every tick's step would be cut short: the gate timeout and NIS window never fill
+        raise ConfigError(f"{robot_file} [estimator.health] max_dt_s = {max_dt:g}: expected at least the control "
+                          f"period ({path} [daemon] control_period_s = {period:g} s)")
     if attack_scale is not None:
         if not attack_scale >= 0:
             raise ConfigError(f"--attack-scale: expected >= 0, got {attack_scale}")

@@ -137,6 +137,8 @@ class Watchdog:
 
     def check_inputs(self, t: float, tick: int, frame, q: np.ndarray, dq: np.ndarray) -> Trip | None:
         c = self.config
+        if not math.isfinite(frame.t):   # NaN never equals the last stamp: every frame would look new
+            return Trip("non_finite", 1.0, 0.0, f"sensor frame t: non-finite time stamp {frame.t}")
         age = self.frame_age(t, frame.t)
         if age >= c.sensor_timeout_s - TICK_ROUNDING_S:
             return Trip("stale_sensors", age, c.sensor_timeout_s,
@@ -245,6 +247,8 @@ class Watchdog:
                 reasons.append(f"stale_sensors: no new sensor frame for {age * 1e3:.0f} ms")
             if frame.bridge_fault:
                 reasons.append(f"bridge_fault: {frame.bridge_fault}")
+            if not math.isfinite(frame.t):
+                reasons.append(f"non_finite: sensor frame time stamp {frame.t}")
             stale = self._stale_command(tick, frame.command_tick)
             if stale is not None:
                 reasons.append(f"stale_command: {stale.detail}")

@@ -84,8 +84,11 @@ def finite(a) -> bool:
 
 @njit(b1(V2, V2, V1, V1, V1, V1), **_JIT)
 def state_finite(cov, rot, vel, pos, gyro_bias, accel_bias) -> bool:
-    """The filter's covariance and nominal state hold no NaN or infinity."""
+    """The filter's covariance and nominal state hold no NaN or infinity, and the covariance's diagonal is
+    positive (a variance of 0 or below is no covariance: a step from a huge but finite input can leave one)."""
     for i in range(cov.shape[0]):
+        if not cov[i, i] > 0.0:
+            return False
         for j in range(cov.shape[1]):
             if not math.isfinite(cov[i, j]):
                 return False

@@ -21,6 +21,10 @@ from estimator.contact import ContactConfig, ContactDetector, foot_forces
 from estimator.ekf import FilterNoise, LegOdometryEKF, all_finite, quat_to_matrix
 from estimator.kinematics import LegKinematics
 
+# Frames in a row that do not advance the filter (a time stamp that is not finite or goes back, a step rolled back)
+# before the estimate is unhealthy: 0.1 s at 50 Hz. A frozen estimate must not pass for a good one.
+STALL_FRAMES = 5
+
 
 @dataclass(frozen=True, slots=True)
 class HealthConfig:
@@ -34,9 +38,15 @@ class HealthConfig:
 
     def __post_init__(self) -> None:
         for name in self.__dataclass_fields__:
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"estimator health {name}: expected a finite value > 0, got {value}")
+            value, most = getattr(self, name), _HEALTH_MAX[name]
+            if not (math.isfinite(value) and 0 < value <= most):
+                raise ValueError(f"estimator health {name}: expected a finite value > 0 and <= {most:g}, got {value}")
+
+
+# Upper bounds of the health keys: past them a check no longer checks anything (a gate that passes every
+# innovation, a divergence that never trips), which the estimator must not be configured into in silence.
+_HEALTH_MAX = {"gate_nis": 1000.0, "agreement_mps": 5.0, "divergence_nis": 1000.0, "window_s": 10.0,
+               "gate_timeout_s": 5.0, "max_velocity_std": 5.0, "max_dt_s": 1.0}
 
 
 @dataclass(frozen=True, slots=True)
@@ -74,6 +84,7 @@ class LegOdometryEstimator:
         self._all_gated_s = 0.0
         self._last_nis = 0.0
         self._force = np.full(len(self.kin.foot_names), np.nan)
+        self._stalled = 0   # frames in a row that did not advance the filter
         self.contacts.reset()
 
     # -- one tick --------------------------------------------------------------------------
@@ -96,11 +107,21 @@ class LegOdometryEstimator:
         imu_rot = None
         if quat_ok:
             imu_rot = quat_to_matrix(quat) if r_bi is None else quat_to_matrix(quat) @ r_bi.T
-        gated = 0
-        if self._last_t is None:
-            self._initialise(frame.t, imu_rot, q, dq, joints_ok)
-        elif frame.t > self._last_t:
-            gated = self._step(frame.t, imu_rot, q, dq, tau, joints_ok)
+        gated, stepped = 0, False
+        t = float(frame.t)
+        if not math.isfinite(t):
+            self.rejected += 1   # no time to step by: the frame is refused whole
+        elif self._last_t is None:
+            self._initialise(t, imu_rot, q, dq, joints_ok)
+            stepped = True
+        elif t > self._last_t:
+            gated, stepped = self._step(t, imu_rot, q, dq, tau, joints_ok)
+        else:
+            # Back in time (a bridge's clock reset, or one frame stamped far ahead): refused, and the clock taken
+            # from it, so that the frames after it step again instead of waiting for a time that is not coming.
+            self.rejected += 1
+            self._last_t = t
+        self._stalled = 0 if stepped else self._stalled + 1
         return self._estimate(frame, gated)
 
     def _initialise(self, t: float, imu_rot: np.ndarray | None, q, dq, joints_ok: bool) -> None:
@@ -112,7 +133,8 @@ class LegOdometryEstimator:
         self.filter.reset(rot, np.array([0.0, 0.0, height]))
         self._last_t = t
 
-    def _step(self, t: float, imu_rot, q, dq, tau, joints_ok: bool) -> int:
+    def _step(self, t: float, imu_rot, q, dq, tau, joints_ok: bool) -> tuple[int, bool]:
+        """One filter step; (blocks gated, whether the step stood: a rolled-back one did not)."""
         health = self.config.health
         dt = t - self._last_t
         self._last_t = t
@@ -120,6 +142,18 @@ class LegOdometryEstimator:
         ekf = self.filter
         # the filter replaces these arrays rather than writing into them, so holding them is a snapshot
         saved = (ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P)
+        try:
+            gated, stood = self._advance(dt, imu_rot, q, dq, tau, joints_ok)
+        except np.linalg.LinAlgError:   # a covariance a huge input left singular
+            gated, stood = 0, False
+        if not stood:   # never let one bad step poison every later one
+            ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P = saved
+            self.rejected += 1
+        return gated, stood
+
+    def _advance(self, dt: float, imu_rot, q, dq, tau, joints_ok: bool) -> tuple[int, bool]:
+        """Propagate and update; False (and nothing else changed) when that leaves the filter unusable."""
+        health, ekf = self.config.health, self.filter
         ekf.propagate(self._gyro, self._accel, dt)
         m = self._meas
         n_feet = self._n_feet
@@ -138,10 +172,8 @@ class LegOdometryEstimator:
             m.offered, nis, m.dims, m.residual, n_feet, health.gate_nis, health.agreement_mps, accept)
         if dims:
             ekf.update(m, accept)
-        if not ekf.finite():  # never let one bad step poison every later one
-            ekf.rot, ekf.vel, ekf.pos, ekf.gyro_bias, ekf.accel_bias, ekf.kf.P = saved
-            self.rejected += 1
-            return gated
+        if not ekf.finite():
+            return gated, False
         if dims:
             alpha = min(1.0, dt / health.window_s)
             self._nis_mean += alpha * (self._last_nis / dims - self._nis_mean)
@@ -152,14 +184,17 @@ class LegOdometryEstimator:
                 ekf.kf.P[3:6, 3:6] += np.eye(3) * ekf.noise.initial_velocity_std**2
         elif legs_used:
             self._all_gated_s = 0.0
-        return gated
+        return gated, True
 
     def diagnosis(self) -> str:
         """Why the estimate is unhealthy ("" when it is healthy)."""
         ekf, health = self.filter, self.config.health
         reasons = []
         if not ekf.finite():
-            reasons.append("the filter state is not finite")
+            reasons.append("the filter state is not finite (or its covariance not positive)")
+        if self._stalled >= STALL_FRAMES:
+            reasons.append(f"{self._stalled} frames in a row did not advance the filter (no usable time stamp, or "
+                           "each step rolled back)")
         if self._nis_mean > health.divergence_nis:
             reasons.append(f"mean NIS per dimension {self._nis_mean:.2f} > {health.divergence_nis}")
         if self._all_gated_s >= health.gate_timeout_s:
@@ -174,8 +209,9 @@ class LegOdometryEstimator:
         ekf, health = self.filter, self.config.health
         vel_std = ekf.velocity_std
         # (a step that left the filter non-finite was rolled back, so the state here is finite)
-        healthy = bool(self._nis_mean <= health.divergence_nis and self._all_gated_s < health.gate_timeout_s
-                       and max(vel_std.tolist()) <= health.max_velocity_std)
+        healthy = bool(0 <= self._nis_mean <= health.divergence_nis and self._all_gated_s < health.gate_timeout_s
+                       and max(vel_std.tolist()) <= health.max_velocity_std and self._stalled < STALL_FRAMES
+                       and ekf.finite())
         rot = ekf.rot
         return StateEstimate(
             # the filter and the detector replace these arrays every step, so they are not copied

@@ -210,6 +210,16 @@ def test_operator_gate_one_console_in_charge():
     assert not gate.request("claim", "", 1.5).accepted
 
 
+def test_a_frame_without_a_finite_time_stamp_trips_non_finite():
+    # NaN never equals the last stamp, so every such frame looked new and stale_sensors could never trip
+    wd = watchdog()
+    q = np.zeros(12)
+    trip = wd.check_inputs(1.0, 50, frame(t=float("nan")), q, q)
+    assert trip is not None and trip.rule == "non_finite" and "time stamp" in trip.detail
+    assert any("non_finite: sensor frame time stamp" in r
+               for r in wd.persisting(1.0, 50, frame(t=float("nan")), None, None, ""))
+
+
 def test_config_out_of_range_is_refused_naming_the_key():
     with pytest.raises(ValueError, match="tilt_deg"):
         WatchdogConfig(tilt_deg=95.0)

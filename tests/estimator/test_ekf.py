@@ -95,7 +95,7 @@ def test_slipping_foot_is_gated_rather_than_corrupting_the_velocity(cfg):
     assert gated > 5 and healthy
     assert err.max() < 0.06
     # the same slip with every gate open: the sliding foot drags the estimate
-    _, err_open, gated_open, _ = _slip(_with_health(cfg, gate_nis=1e12, agreement_mps=1e12))
+    _, err_open, gated_open, _ = _slip(_with_health(cfg, gate_nis=1000.0, agreement_mps=5.0))   # as open as load allows
     assert gated_open == 0
     assert err_open.max() > 2 * err.max()
 
@@ -127,6 +127,35 @@ def test_non_finite_measurements_are_refused_without_poisoning_the_state(cfg):
     assert last_dirty.rejected == len(bad) and last_clean.rejected == 0
     # five refused inputs out of 200 ticks leave the estimate where the clean one is
     np.testing.assert_allclose(last_dirty.base_lin_vel_world, last_clean.base_lin_vel_world, atol=0.02)
+
+
+# Found by fuzzing (2026-12-25): each left the estimate frozen or absurd while it said it was healthy.
+
+def test_a_frame_stamped_far_ahead_costs_one_frame_not_every_later_one(cfg):
+    frames = _frames(cfg, 4.0)
+    clean, dirty = make_estimator(cfg), make_estimator(cfg)
+    for k, f in enumerate(frames):
+        a = clean.update(f)
+        b = dirty.update(dataclasses.replace(f, t=f.t + 100.0) if k == 100 else f)
+    # every frame after the bad one was skipped (t < t + 100), the estimate frozen and "healthy", until now
+    assert b.healthy and b.rejected == 1
+    np.testing.assert_allclose(b.base_lin_vel_world, a.base_lin_vel_world, atol=0.05)
+
+
+@pytest.mark.parametrize("bad", ["t_nan", "accel_huge_once", "accel_huge_always"])
+def test_frames_that_cannot_advance_the_filter_make_it_unhealthy_and_never_raise(cfg, bad):
+    est = make_estimator(cfg)
+    out = []
+    for k, f in enumerate(_frames(cfg, 3.0)):
+        if k >= 100 and bad == "t_nan":
+            f = dataclasses.replace(f, t=float("nan"))
+        if (k == 100 and bad == "accel_huge_once") or (k >= 100 and bad == "accel_huge_always"):
+            f = dataclasses.replace(f, accel=np.array([1e18 if bad == "accel_huge_once" else 1e200, 0.0, 9.8]))
+        out.append(est.update(f))   # a LinAlgError on every frame after a 1e18 m/s^2 sample until now
+    assert out[99].healthy and not out[-1].healthy
+    last = out[-1]
+    assert np.all(np.isfinite(last.base_lin_vel_world)) and np.all(last.velocity_std >= 0)
+    assert est.diagnosis()
 
 
 def test_legs_that_contradict_the_imu_make_it_unhealthy_and_the_daemon_damps(cfg):
@@ -198,6 +227,13 @@ def test_estimator_choice_and_bad_estimator_config_are_refused_before_the_robot_
     run.write_text(text.replace('policy = "policies/', 'policy = "" # '))
     with pytest.raises(ConfigError, match="off_force_n"):
         load_run_config(run)
+    # values that turn a health check off, or a max_dt_s below the tick that starves it (loaded until 2026-12-25)
+    for extra, message in (("max_dt_s = 1e-12", r"max_dt_s = 1e-12: expected at least the control period"),
+                           ("gate_timeout_s = 1e12", r"gate_timeout_s: expected a finite value > 0 and <= 5"),
+                           ("max_velocity_std = 1e12", r"max_velocity_std: expected a finite value > 0 and <= 5")):
+        (bad / "a1.toml").write_text(robot + f"\n[estimator.health]\n{extra}\n")
+        with pytest.raises(ConfigError, match=message):
+            load_run_config(run)
 
 
 
