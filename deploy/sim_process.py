@@ -48,7 +48,9 @@ def run_sim(cfg: RunConfig, *, seed: int, duration_s: float | None, viewer: bool
     transport = resolve(TRANSPORTS, "bus", cfg.bus.kind)(cfg.bus.sim)
     key = {name: topics.key(cfg.robot_id, name) for name in ("sensors", "truth", "joint_command", "perturbation",
                                                              "attack/applied")}
-    commands = transport.subscribe(key["joint_command"], JointCommand, "latest")
+    # Every command, in order: with only the newest kept, a refused one that came after the daemon's pushed it out,
+    # and the sim timed out while the daemon was commanding every tick.
+    commands = transport.subscribe(key["joint_command"], JointCommand, "all")
     perturbations = transport.subscribe(key["perturbation"], Perturbation, "all")
     # The daemon says every tick which attack forces it applies (after its envelope); they expire like the
     # joint command does, so a daemon that dies does not leave them pushing.
@@ -65,7 +67,7 @@ def run_sim(cfg: RunConfig, *, seed: int, duration_s: float | None, viewer: bool
     gc.freeze()  # as in the daemon: collections in the loop scan only the loop's own objects
     dt = bridge.model.opt.timestep
     wall0 = time.perf_counter()
-    seen, was_timed_out, k = 0, False, 0
+    was_timed_out, k = False, 0
     attack_seen, attack_at, attack_on = 0, 0.0, False
 
     def publish_state() -> None:
@@ -85,14 +87,14 @@ def run_sim(cfg: RunConfig, *, seed: int, duration_s: float | None, viewer: bool
                 skipped = int(clock.now() / dt) - k
                 report.missed_steps += skipped
                 k += skipped
-            if commands.received != seen:
-                seen = commands.received
+            for command in commands.take():   # the last accepted one stands
                 try:
-                    bridge.write(commands.latest())
+                    bridge.write(command)
                     report.commands += 1
                 except LocokitError as exc:
                     report.rejected_commands += 1
-                    log.warning("rejected joint command: %s", exc)
+                    if report.rejected_commands <= 10 or report.rejected_commands % 1000 == 0:   # a flood: throttled
+                        log.warning("rejected joint command #%d: %s", report.rejected_commands, exc)
             if attacks.received != attack_seen:
                 attack_seen, attack_at = attacks.received, bridge.time
                 a = attacks.latest()

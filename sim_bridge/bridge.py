@@ -42,6 +42,10 @@ class SimConfig:
                 raise ValueError(f"{name}: expected a standard deviation >= 0, got {getattr(self, name)}")
 
 
+_COMMAND_FIELDS = ("q_des", "dq_des", "kp", "kd", "tau_ff")
+_COMMAND_MAX = (1e3, 1e4, 1e5, 1e4, 1e5)   # rad, rad/s, N m/rad, N m s/rad, N m: absolute values
+
+
 class MujocoBridge:
     """One simulated robot. Joint arrays in messages are keyed by URDF joint names."""
 
@@ -211,6 +215,13 @@ class MujocoBridge:
         fields = np.ascontiguousarray(np.stack([cmd.q_des, cmd.dq_des, cmd.kp, cmd.kd, cmd.tau_ff])[:, order])
         if not np.all(np.isfinite(fields)):
             raise BridgeError("joint command: non-finite value; the bridge keeps damping")
+        # Finite is not enough: kp 1e300 at q_des 1e300 overflows the PD to NaN, which MuJoCo zeroes (limp).
+        # No controller sends values near these; the daemon's contract bounds its gains far below them.
+        if bad := [name for name, row, most in zip(_COMMAND_FIELDS, fields, _COMMAND_MAX, strict=True)
+                   if np.max(np.abs(row)) > most]:
+            raise BridgeError(f"joint command: {', '.join(bad)} beyond any joint's (at most "
+                              f"{', '.join(f'{n} {m:g}' for n, m in zip(_COMMAND_FIELDS, _COMMAND_MAX, strict=True))}"
+                              "); the bridge keeps its last command")
         fields[2:4] = np.maximum(fields[2:4], 0.0)  # negative gains would push the robot away
         self._cmd = fields
         self._last_cmd_time = float(self.data.time)

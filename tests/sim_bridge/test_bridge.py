@@ -51,3 +51,29 @@ def test_a_diverged_simulation_stops_and_says_so_instead_of_respawning_the_robot
     bridge.advance_to(1.0)
     assert bridge.time == t                  # and it stays stopped
     bridge.close()
+
+
+def test_a_finite_command_whose_pd_would_overflow_is_refused_and_the_last_one_stands():
+    import dataclasses
+
+    import pytest
+
+    from bus.errors import BridgeError
+
+    cfg = load_run_config(ROOT / "configs" / "a1_sim.toml")
+    bridge = make_mujoco_bridge(cfg, seed=0)
+    bridge.open()
+    bridge.activate()
+    n = len(bridge.joint_names)
+    q0 = np.array([cfg.robot.default_joint_angles[j] for j in bridge.joint_names])
+    stiff = JointCommand(t=0.0, tick=1, joint_names=bridge.joint_names, q_des=q0, dq_des=np.zeros(n),
+                         kp=np.full(n, 60.0), kd=np.full(n, 2.0), tau_ff=np.zeros(n))
+    bridge.write(stiff)
+    huge = dataclasses.replace(stiff, tick=2, kp=np.full(n, 1e300), q_des=np.full(n, 1e300))
+    # accepted until 2026-12-25 (found by fuzzing): the PD overflowed to NaN, MuJoCo zeroed it, the joints went limp
+    with pytest.raises(BridgeError, match=r"joint command: q_des, kp beyond any joint's"):
+        bridge.write(huge)
+    bridge.advance_to(0.05)
+    frame = bridge.read()
+    assert frame.command_tick == 1 and np.all(np.isfinite(frame.tau)) and frame.bridge_fault == ""
+    bridge.close()
