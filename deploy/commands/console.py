@@ -7,6 +7,7 @@ import getpass
 import os
 import socket
 
+from bus.errors import ConfigError
 from deploy.commands import add_config_argument, positive_float
 from deploy.config import load_run_config
 from deploy.console.app import run_console
@@ -66,6 +67,9 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
+    if args.gamepad is not None and not args.gamepad.strip():   # an empty "$PAD": the UI without its dead-man
+        raise ConfigError("--gamepad: expected a device (/dev/input/eventN) or 'auto', got ''; leave it out for "
+                          "the keyboard only")
     cfg = load_run_config(args.config, policy=args.policy)
     options = LinkOptions(heartbeat_hz=args.heartbeat_hz, max_accel_mps2=args.max_accel,
                           max_yaw_accel_radps2=args.max_yaw_accel)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import select
 import threading
 from collections.abc import Mapping
@@ -69,7 +70,7 @@ class PadCommand:
 def stick_to_unit(raw: int, lo: int, hi: int, deadzone: float) -> float:
     """A raw axis value as -1..1 (centre 0), with the deadzone removed and the rest rescaled to stay continuous."""
     centre, half = (lo + hi) / 2.0, (hi - lo) / 2.0
-    if half <= 0:
+    if half <= 0 or not math.isfinite(raw):   # evdev gives integers; anything else is no stick position
         return 0.0
     x = max(-1.0, min(1.0, (raw - centre) / half))
     if abs(x) <= deadzone:

@@ -58,6 +58,8 @@ class TwistLimits:
 
 
 def _clip(value: float, bounds: tuple[float, float]) -> float:
+    if not math.isfinite(value):   # min/max would pass a NaN through (or make it a bound): no command is 0
+        return min(max(0.0, bounds[0]), bounds[1])
     return min(max(value, bounds[0]), bounds[1])
 
 
@@ -78,8 +80,11 @@ def ramp(sent: Twist, target: Twist, dt_s: float, max_accel_mps2: float, max_yaw
     The planar change is limited by its length (so a diagonal accelerates no harder than a straight
     line), the yaw change on its own; a target within reach this step is reached exactly.
     """
-    if dt_s <= 0.0:
+    if not dt_s > 0.0:
         return sent
+    # a component of the target that is no number holds what was sent
+    target = Twist(*(t if math.isfinite(t) else s for t, s in zip((target.vx, target.vy, target.wz),
+                                                                  (sent.vx, sent.vy, sent.wz), strict=True)))
     dvx, dvy = target.vx - sent.vx, target.vy - sent.vy
     step = max_accel_mps2 * dt_s
     dist = math.hypot(dvx, dvy)

@@ -457,3 +457,23 @@ def test_console_refuses_a_heartbeat_too_slow_for_the_daemons_timeout_before_ope
 
     with pytest.raises(ConfigError, match="heartbeat_hz"):
         main(["--config", str(ROOT / "configs/a1_sim.toml"), "--heartbeat-hz", "3"])
+
+
+def test_a_nan_axis_or_target_becomes_no_command_not_a_full_stick():
+    # found by fuzzing (2026-12-25): stick_to_unit(nan) gave 1.0, and clamp and ramp passed NaN through
+    from deploy.console.twist import clamp
+
+    assert pad.stick_to_unit(math.nan, -32768, 32767, 0.1) == 0.0
+    limits = TwistLimits(vx=(-1.0, 1.0), vy=(-0.5, 0.5), wz=(-1.0, 1.0))
+    assert clamp(Twist(math.nan, 0.2, math.inf), limits) == Twist(0.0, 0.2, 0.0)
+    sent = Twist(0.3, 0.0, 0.1)
+    stepped = ramp(sent, Twist(math.nan, 0.0, math.nan), 0.02, 1.0, 1.0)
+    assert stepped == sent
+
+
+def test_an_empty_gamepad_device_is_refused_not_taken_for_none(capsys):
+    from deploy.cli import main
+
+    # `--gamepad "$PAD"` with PAD unset opened the UI without its dead-man until 2026-12-25
+    assert main(["console", "--config", "configs/a1_sim.toml", "--gamepad", ""]) == 2
+    assert "--gamepad: expected a device" in capsys.readouterr().err
