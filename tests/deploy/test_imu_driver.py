@@ -85,15 +85,20 @@ def test_driver_errors_name_the_table_the_imu_keys_live_in(tmp_path):
         driver_settings(run, port="/dev/ttyACM0", baud=20_000_000)
 
 
+def _stream(pty, packet: bytes, n: int) -> None:
+    """`n` copies of a packet, 5 ms apart, as a device streams."""
+    for _ in range(n):
+        pty.write(packet)
+        time.sleep(0.005)
+
+
 def test_nonfinite_readings_are_dropped_and_counted_and_a_run_that_published_none_fails():
     nan = encode_imu_packet(np.array([np.nan, 0.0, -1.0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
     with PtyPair() as pty, InProcessTransport() as bus, BusImu(bus, "a1") as imu:
         stop = threading.Event()
         driver, result = run_in_thread(ImuConfig(source="bus", port=pty.path), bus, stop=stop)
         try:
-            for _ in range(20):
-                pty.write(nan)
-                time.sleep(0.005)
+            _stream(pty, nan, 20)
         finally:
             stop.set()
             driver.join(timeout=5.0)
@@ -112,9 +117,7 @@ def test_a_reading_whose_quaternion_stopped_coming_is_dropped_as_stale_not_sent_
             pty.write(encode_filter_quaternion(np.array([1.0, 0.0, 0.0, 0.0])) + accel_gyro)
             wait_for(lambda: imu.stats().received == 1, "the sample with a quaternion")
             time.sleep(0.06)                       # past stale_timeout_s (0.05) since the quaternion
-            for _ in range(5):
-                pty.write(accel_gyro)
-                time.sleep(0.005)
+            _stream(pty, accel_gyro, 5)
         finally:
             stop.set()
             driver.join(timeout=5.0)
