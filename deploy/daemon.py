@@ -161,7 +161,7 @@ class Daemon:
         self._mode_inbox.listener = self._on_mode_request
         # Heartbeats are stamped on our clock as they arrive, so their age is not rounded up to a tick.
         self._heartbeat_inbox = tr.subscribe(self._key["heartbeat"], Heartbeat, "latest")
-        self._heartbeat_inbox.listener = lambda hb: self.gate.heard(hb.source, stack.clock.now())
+        self._heartbeat_inbox.listener = lambda hb: self.gate.heard(hb.source, stack.clock.now(), hb.seq)
         # Only an in-process bridge that can push bodies takes perturbations from the daemon; `locokit sim`
         # subscribes to them itself, and a hardware bridge has no way to apply them.
         self._apply_wrench = getattr(stack.bridge, "apply_wrench", None) if stack.publish_inputs else None
@@ -305,6 +305,8 @@ class Daemon:
             self._operator_inputs(t)
             if wd is not None:
                 self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator), t)
+                if self.mode != "damp" and (shared := self.gate.shared_operator_id(t)):
+                    self._trip("heartbeat", t, detail=shared)
                 self._check(wd.check_overruns(), t)
             self._attack_step(t, truth)
             if frame is None or self.mode == "damp":

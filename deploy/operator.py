@@ -9,7 +9,12 @@ console is in charge), and every change is an event.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
+
+# Each console's heartbeat seq goes up by one. Going back this often within the window is not one console
+# restarting but two sending under one id: neither then has the dead-man it thinks it has.
+SHARED_ID_REWINDS, SHARED_ID_WINDOW_S = 3, 2.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -24,10 +29,25 @@ class OperatorGate:
         self.operator = ""
         self._since: float | None = None           # when the operator claimed (its heartbeat age starts there)
         self._heard: dict[str, float] = {}         # console id -> our clock when its last heartbeat arrived
+        self._seq: dict[str, int] = {}             # console id -> its last heartbeat's seq
+        self._rewinds: dict[str, deque[float]] = {}   # console id -> when its seq went back, the newest few
 
-    def heard(self, source: str, t: float) -> None:
-        """A heartbeat from `source` arrived at `t` (on the daemon's clock)."""
+    def heard(self, source: str, t: float, seq: int | None = None) -> None:
+        """A heartbeat from `source` (its `seq`) arrived at `t` (on the daemon's clock)."""
         self._heard[source] = t
+        if seq is not None:
+            last = self._seq.get(source)
+            if last is not None and seq <= last:
+                self._rewinds.setdefault(source, deque(maxlen=SHARED_ID_REWINDS)).append(t)
+            self._seq[source] = seq
+
+    def shared_operator_id(self, t: float) -> str:
+        """Why the operator's id seems to be sent by two consoles ('' when it does not)."""
+        rewinds = self._rewinds.get(self.operator) if self.operator else None
+        if rewinds is None or len(rewinds) < SHARED_ID_REWINDS or t - rewinds[0] > SHARED_ID_WINDOW_S:
+            return ""
+        return (f"two consoles send heartbeats as {self.operator!r} (its seq went back {SHARED_ID_REWINDS} times in "
+                f"{t - rewinds[0]:.1f} s): each console needs its own --id")
 
     def heartbeat_age(self, t: float) -> float | None:
         """Seconds since the operator's last heartbeat (or its claim, if none since); None: no operator."""

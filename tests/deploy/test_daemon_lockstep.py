@@ -211,3 +211,21 @@ def test_a_flood_of_refused_requests_is_summarised_in_one_event_not_one_each(cfg
     refused = [e for e in daemon.stats.events if e.kind == "refused"]
     assert len(refused) == REFUSED_EVENTS_PER_TICK + 1 and daemon.mode == "stand"
     assert refused[-1].rule == "flood" and refused[-1].detail.startswith(f"{10_000 - REFUSED_EVENTS_PER_TICK} more")
+
+
+def test_two_consoles_with_one_id_trip_the_heartbeat_rule(cfg):
+    from bus.messages import Heartbeat, OperatorRequest
+
+    def consoles(daemon, stack, k):
+        tr = stack.transport
+        if k == 60:
+            tr.publish(topics.key("a1", "operator"), OperatorRequest(t=0.0, tick=k, action="claim", source="pad"))
+        if k >= 60:   # each console beats every tick, counting from its own start
+            tr.publish(topics.key("a1", "heartbeat"), Heartbeat(t=0.0, tick=k, source="pad", seq=k - 60))
+            if k >= 70:
+                tr.publish(topics.key("a1", "heartbeat"), Heartbeat(t=0.0, tick=k, source="pad", seq=k - 70))
+
+    daemon, _ = _run(cfg, 2.0, before_tick=consoles)
+    trips = [e for e in daemon.stats.events if e.kind == "trip"]
+    assert daemon.mode == "damp" and trips and trips[0].rule == "heartbeat"
+    assert "two consoles send heartbeats as 'pad'" in trips[0].detail

@@ -175,6 +175,20 @@ def test_heartbeat_trips_at_its_timeout_once_a_console_is_in_charge():
     assert trip.rule == "heartbeat" and "console-a" in trip.detail
 
 
+def test_two_consoles_sending_heartbeats_under_one_id_are_told_apart_from_one_that_restarted():
+    # found by fuzzing (2026-12-25): two consoles with one --id were both the operator, each one's heartbeat keeping
+    # the other's dead-man alive
+    gate = OperatorGate()
+    assert gate.request("claim", "pad", 0.0).accepted
+    for k, seq in enumerate([5, 6, 7, 0, 1, 2]):   # one console restarted: its seq went back once
+        gate.heard("pad", 0.02 * k, seq)
+    assert gate.shared_operator_id(0.2) == ""
+    for k, seq in enumerate([3, 100, 4, 101, 5, 102]):   # two senders interleaved
+        gate.heard("pad", 1.0 + 0.02 * k, seq)
+    assert "two consoles send heartbeats as 'pad'" in gate.shared_operator_id(1.2)
+    assert gate.shared_operator_id(1.2 + 3.0) == ""   # older than the window: gone
+
+
 def test_reset_is_refused_while_a_condition_persists():
     wd = watchdog()
     q = np.zeros(N)
