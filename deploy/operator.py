@@ -37,7 +37,7 @@ class OperatorGate:
         self._heard[source] = t
         if seq is not None:
             last = self._seq.get(source)
-            if last is not None and seq <= last:
+            if last is not None and seq < last:   # a repeat is not a rewind (a sender that does not count)
                 self._rewinds.setdefault(source, deque(maxlen=SHARED_ID_REWINDS)).append(t)
             self._seq[source] = seq
 
