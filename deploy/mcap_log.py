@@ -21,6 +21,7 @@ import fcntl
 import json
 import logging
 import os
+import select
 import struct
 import subprocess
 import sys
@@ -50,6 +51,11 @@ _MESSAGE, _METADATA = 0, 1
 PIPE_BYTES = 1 << 20        # the pipe's size (Linux F_SETPIPE_SZ; the default max): ~125 lockstep ticks
 WRITER_POLL_S = 0.01
 F_SETPIPE_SZ = 1031
+# A writer that takes nothing from a full pipe for this long (stopped, hung, a disk that blocks) loses the log
+# rather than stalling the daemon; what waits for it meanwhile is bounded too.
+STALL_S = 2.0
+MAX_PENDING_BYTES = 64 << 20
+CLOSE_S = 30.0              # close(): for the last bytes to go in, and for the writer to finish the file
 
 # Foxglove's own schemas, as its docs define them (docs.foxglove.dev/docs/sdk/schemas), recognised by name.
 _TIME = {"type": "object", "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}}
@@ -112,7 +118,7 @@ class McapFile:
         if convert is not None:
             try:
                 convert(log_time_ns, payload)
-            except (orjson.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+            except (orjson.JSONDecodeError, KeyError, TypeError, ValueError, OverflowError) as exc:   # t = 1e300
                 # A malformed message on the bus is recorded as it came, without its Foxglove twin;
                 # it must not end the log.
                 self.foxglove_skipped += 1
@@ -200,8 +206,15 @@ class McapRecorder:
         self._proc = subprocess.Popen([sys.executable, "-m", "deploy.mcap_log", config.decode()],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         self._pipe: BinaryIO = self._proc.stdin  # type: ignore[assignment]
+        self._fd = self._pipe.fileno()
         with contextlib.suppress(OSError):  # not Linux, or above pipe-max-size: the default 64 KiB pipe
-            fcntl.fcntl(self._pipe.fileno(), F_SETPIPE_SZ, PIPE_BYTES)
+            fcntl.fcntl(self._fd, F_SETPIPE_SZ, PIPE_BYTES)
+        # Never blocking the tap (the tick, in lockstep; a Zenoh thread, in real time): what the pipe cannot take
+        # waits here, and a writer that stops reading for STALL_S has its log abandoned, not the daemon stalled.
+        os.set_blocking(self._fd, False)
+        self._pending = bytearray()
+        self._stalled_since: float | None = None
+        self.error = ""           # why the log is incomplete ('' while it is whole)
         self._now = now
         self._lock = threading.Lock()
         self._batch: list[bytes] = []
@@ -248,14 +261,39 @@ class McapRecorder:
             self._write_batch()
 
     def _write_batch(self) -> None:
-        data, self._batch = b"".join(self._batch), []
+        self._pending += b"".join(self._batch)
+        self._batch = []
         try:
-            self._pipe.write(data)
-            self._pipe.flush()
-        except (BrokenPipeError, ValueError):
-            if not self._closed:
-                self._closed = True
-                log.error("the log writer for %s stopped: %s", self.path, self._writer_error())
+            self._drain()
+        except OSError:   # a broken pipe: the writer is gone
+            self._stop(f"the log writer stopped: {self._writer_error()}")
+            return
+        if not self._pending:
+            self._stalled_since = None
+            return
+        now = time.monotonic()
+        if self._stalled_since is None:
+            self._stalled_since = now
+        elif now - self._stalled_since > STALL_S or len(self._pending) > MAX_PENDING_BYTES:
+            self._proc.kill()   # stopped (SIGSTOP) or hung: it will not finish the file
+            self._stop(f"the log writer stopped reading for {now - self._stalled_since:.1f} s; the log was abandoned "
+                       f"there (`locokit log recover` repairs the file up to its cut)")
+
+    def _drain(self) -> None:
+        """Write what the pipe takes now, without waiting."""
+        while self._pending:
+            try:
+                n = os.write(self._fd, self._pending)
+            except BlockingIOError:
+                return
+            del self._pending[:n]
+
+    def _stop(self, why: str) -> None:
+        if not self._closed:
+            self._closed = True
+            self.error = why
+            self._pending.clear()
+            log.error("log %s: %s", self.path, why)
 
     def _writer_error(self) -> str:
         self._proc.stdin = None
@@ -270,19 +308,40 @@ class McapRecorder:
         return last.split(": ", 1)[1] if last.startswith("bus.errors.") and ": " in last else last[-2000:]
 
     def close(self) -> None:
-        """Send what is left, let the writer finish the file, and wait for it; safe to call twice."""
+        """Send what is left, let the writer finish the file, and wait for it; safe to call twice. A log that
+        could not be finished says why in `error` (it does not raise: the run's summary must survive it)."""
         with self._lock:
-            if self._closed:
-                return
-            if self._batch:
-                self._write_batch()
-            self._closed = True
-        with contextlib.suppress(BrokenPipeError):
+            if not self._closed:
+                if self._batch:
+                    self._write_batch()
+                end = time.monotonic() + CLOSE_S
+                while self._pending and not self._closed and time.monotonic() < end:
+                    try:
+                        self._drain()
+                    except OSError:
+                        self._stop(f"the log writer stopped before the end: {self._writer_error()}")
+                    select.select([], [self._fd], [], 0.05)
+                if self._pending and not self._closed:
+                    self._proc.kill()
+                    self._stop(f"the log writer took none of the last {len(self._pending)} bytes in {CLOSE_S:g} s")
+                self._closed = True
+        with contextlib.suppress(OSError):
             self._pipe.close()
         self._proc.stdin = None  # closed above: communicate() must not flush it
-        _, err = self._proc.communicate(timeout=120)
-        if self._proc.returncode != 0:
-            raise ConfigError(f"--log {self.path}: the log writer failed: {err.decode(errors='replace')[-2000:]}")
+        try:
+            _, err = self._proc.communicate(timeout=CLOSE_S)
+        except subprocess.TimeoutExpired:
+            self._proc.kill()
+            _, err = self._proc.communicate()
+            self.error = self.error or (f"the log writer did not finish the file in {CLOSE_S:g} s and was killed "
+                                        "(`locokit log recover` repairs it)")
+        if self._proc.returncode != 0 and not self.error:
+            text = err.decode(errors="replace").strip().splitlines()
+            code = self._proc.returncode
+            how = f"killed by signal {-code}" if code < 0 else f"exit status {code}"
+            self.error = f"the log writer failed ({how}){': ' + text[-1][-2000:] if text else ''}"
+        if self.error:
+            log.error("log %s is incomplete: %s", self.path, self.error)
 
 
 def _frames(buffer: bytearray):

@@ -92,14 +92,16 @@ def run_daemon(cfg: RunConfig, *, lockstep: bool, duration_s: float, seed: int =
         summary = daemon.run(duration_s)
         summary["bridge_timing_ms"] = bridge_timing(stack.bridge)
     finally:
-        if recorder is not None:
-            recorder.close()
-        stack.close()
+        try:
+            if recorder is not None:
+                recorder.close()
+        finally:   # the bridge and the bus are closed whatever the log did
+            stack.close()
     summary.update(
         config=str(cfg.path), robot=cfg.robot.name, lockstep=lockstep, seed=seed, target_mode=target,
         twist=list(twist), policy=str(cfg.policy_path or ""), final_mode=daemon.mode,
         log=str(log_path) if log_path else None, log_messages=recorder.messages if recorder else 0,
-        log_write_s=recorder.record_s if recorder else 0.0,
+        log_write_s=recorder.record_s if recorder else 0.0, log_error=recorder.error if recorder else "",
         realtime_scheduling=realtime, attack=attack or "",
         attack_envelope=dataclasses.asdict(daemon.envelope.counts), malformed_messages=daemon.malformed_messages(),
         overflowed_messages=daemon.overflowed_messages(),

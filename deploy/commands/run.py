@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from bus.errors import ConfigError
@@ -90,7 +91,8 @@ def format_summary(s: dict) -> str:
         lines.append("  dropped messages beyond an inbox's limit between two ticks (the oldest): "
                      + ", ".join(f"{k} {n}" for k, n in dropped.items()))
     if s["log"]:
-        lines.append(f"  log: {s['log']} ({s['log_messages']} messages)")
+        lines.append(f"  log: {s['log']} ({s['log_messages']} messages)"
+                     + (f"; INCOMPLETE: {s['log_error']}" if s.get("log_error") else ""))
     return "\n".join(lines)
 
 
@@ -114,4 +116,7 @@ def main(argv: list[str]) -> int:
         write_json(args.summary_json, summary)
     if not args.quiet:
         print(format_summary(summary))
+    if summary.get("log_error"):   # the run went on; its log did not, and that must not pass for a whole one
+        print(f"locokit run: the log {summary['log']} is incomplete: {summary['log_error']}", file=sys.stderr)
+        return 1
     return 0
