@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from bus import topics
+from bus.errors import ConfigError
 from deploy.config import RunConfig
 from deploy.mcap_log import McapFile
 from deploy.runner import log_metadata
@@ -30,12 +31,18 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
     lock = threading.Lock()
     t0 = time.monotonic()
     keys: dict[str, int] = {}
+    failed: list[str] = []   # why the file could not be written on (a full disk): the recording ends there
 
     def on_payload(key: str, payload: bytes) -> None:
         stamp = int((time.monotonic() - t0) * 1e9)
         with lock:
             if not stop.is_set():
-                file.add(key, stamp, payload)
+                try:
+                    file.add(key, stamp, payload)
+                except OSError as exc:
+                    failed.append(f"{out}: cannot write ({exc.strerror or exc}) after {file.messages} messages")
+                    stop.set()
+                    return
                 keys[key] = keys.get(key, 0) + 1
 
     transport = ZenohTransport(cfg.bus.recorder)
@@ -46,13 +53,22 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
                 if duration_s is not None and time.monotonic() - t0 >= duration_s:
                     break
                 with lock:  # a quiet bus still gets its data to disk within the flush interval
-                    file.flush_if_due()
+                    try:
+                        file.flush_if_due()
+                    except OSError as exc:
+                        failed.append(f"{out}: cannot write ({exc.strerror or exc}) after {file.messages} messages")
+                        break
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: a clean end of the file
             pass
     finally:
         stop.set()
         transport.close()
         with lock:
-            file.close()
+            try:
+                file.close()
+            except OSError as exc:
+                failed.append(f"{out}: cannot finish the file ({exc.strerror or exc})")
+    if failed:
+        raise ConfigError(f"{failed[0]}; `locokit log recover {out}` saves what reached the disk")
     return {"log": str(out), "duration_s": time.monotonic() - t0, "messages": file.messages,
             "topics": dict(sorted(keys.items()))}

@@ -80,3 +80,46 @@ def test_locokit_record_records_every_process_on_the_bus(tmp_path):
     # the sim's frames (200 Hz) and the daemon's status (50 Hz) and commands, over about 3 s
     assert counts["sensors"] > 400 and counts["status"] > 100 and counts["joint_command"] > 100, counts
     assert counts["foxglove/joint_states"] == counts["sensors"]
+
+
+def test_locokit_record_on_a_full_disk_ends_in_one_line_naming_the_file(tmp_path, monkeypatch):
+    # two chained OSError tracebacks and no summary, found by fuzzing on a 2 MB tmpfs, until 2026-12-25
+    import threading
+
+    import pytest
+
+    from bus.errors import ConfigError
+    from bus.messages import TwistCommand
+    from bus.zenoh_transport import ZenohTransport
+    from deploy.config import load_run_config
+    from deploy.mcap_log import McapFile
+    from deploy.recorder import record_bus
+
+    cfg = load_run_config(write_config(tmp_path))
+    real, written = McapFile.add, []
+
+    def add_until_full(self, key, stamp, payload):
+        if len(written) >= 3:
+            raise OSError(28, "No space left on device")
+        written.append(key)
+        real(self, key, stamp, payload)
+
+    monkeypatch.setattr(McapFile, "add", add_until_full)
+    out = tmp_path / "bus.mcap"
+    sender = ZenohTransport(cfg.bus.daemon)
+    stop = threading.Event()
+
+    def send():
+        while not stop.is_set():
+            sender.publish(f"locokit/{cfg.robot_id}/twist", TwistCommand(t=0.0, tick=0, vx=0.1, vy=0.0, wz=0.0))
+            stop.wait(0.02)
+
+    thread = threading.Thread(target=send, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(ConfigError, match=r"bus\.mcap: cannot write \(No space left on device\) after"):
+            record_bus(cfg, out, duration_s=5.0)
+    finally:
+        stop.set()
+        thread.join()
+        sender.close()
