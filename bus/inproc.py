@@ -9,7 +9,7 @@ from __future__ import annotations
 from typing import TypeVar
 
 from bus.codec import encode
-from bus.transport import Inbox, Keep, RawCallback
+from bus.transport import Inbox, Keep, RawCallback, check_payload
 
 M = TypeVar("M")
 
@@ -44,7 +44,7 @@ class InProcessTransport:
             self._deliver(bus_key, encode(msg), inboxes, taps)
 
     def publish_payload(self, bus_key: str, payload: bytes) -> None:
-        self._deliver(bus_key, payload, *self._route(bus_key))
+        self._deliver(bus_key, check_payload(bus_key, payload), *self._route(bus_key))
 
     def _deliver(self, bus_key: str, payload: bytes, inboxes: tuple[Inbox, ...],
                  taps: tuple[RawCallback, ...]) -> None:

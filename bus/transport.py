@@ -13,7 +13,7 @@ from collections.abc import Callable
 from typing import Generic, Literal, Protocol, TypeVar
 
 from bus.codec import decode
-from bus.errors import DecodeError
+from bus.errors import DecodeError, TransportError
 
 M = TypeVar("M")
 Keep = Literal["latest", "all"]
@@ -22,6 +22,13 @@ log = logging.getLogger("locokit.bus")
 
 # An "all" inbox that nobody drains must not grow without bound: past this it drops the oldest.
 ALL_QUEUE_LIMIT = 10_000
+
+
+def check_payload(bus_key: str, payload: object) -> bytes:
+    """A payload as the transports send it: bytes (a str would break a recorder's batch, and Zenoh took it)."""
+    if not isinstance(payload, (bytes, bytearray)):
+        raise TransportError(f"publish on {bus_key!r}: expected a bytes payload, got {type(payload).__name__}")
+    return bytes(payload)
 
 
 class Inbox(Generic[M]):

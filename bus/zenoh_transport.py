@@ -19,7 +19,7 @@ import zenoh
 
 from bus.codec import encode
 from bus.errors import TransportError
-from bus.transport import Inbox, Keep, RawCallback
+from bus.transport import Inbox, Keep, RawCallback, check_payload
 
 M = TypeVar("M")
 log = logging.getLogger("locokit.bus")
@@ -151,6 +151,7 @@ class ZenohTransport:
         """Send bytes on `bus_key`; after close() this does nothing, like the in-process transport."""
         if self._closed:
             return
+        payload = check_payload(bus_key, payload)
         publisher = self._publishers.get(bus_key) or self._declare_publisher(bus_key)
         if publisher is None:  # closed by another thread meanwhile
             return

@@ -63,3 +63,20 @@ def test_a_subscriber_or_tap_added_after_publishing_starts_receives_from_then_on
         bus.publish_payload(twist, b"{")
     assert len(inbox.take()) == 2 and inbox.malformed == 1
     assert seen == [twist, twist]
+
+
+def test_a_payload_that_is_not_bytes_is_refused_and_a_recorder_tap_keeps_working():
+    # a str payload broke every later publish of a recording daemon (found by fuzzing, 2026-12-25)
+    import pytest
+
+    from bus.errors import TransportError
+    from bus.inproc import InProcessTransport
+
+    seen = []
+    with InProcessTransport() as bus:
+        bus.tap("locokit/a1", lambda key, payload: seen.append(payload))
+        for bad in ("text", 5, None, [1]):
+            with pytest.raises(TransportError, match="expected a bytes payload"):
+                bus.publish_payload("locokit/a1/twist", bad)
+        bus.publish_payload("locokit/a1/twist", b"{}")
+    assert seen == [b"{}"]
