@@ -7,6 +7,7 @@ the same JSON as in-process; decoding happens in the subscriber's Inbox, on Zeno
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import re
@@ -123,6 +124,11 @@ def _zenoh_message(exc: Exception) -> str:
     return _RUST_LOCATION.sub("", str(exc)).strip()
 
 
+# Publishers kept per key: each is declared once and reused, but a sender of ever new keys must not grow the cache
+# (and every later declaration's cost) without bound.
+MAX_PUBLISHERS = 1024
+MAX_KEY_CHARS = 1024
+
 class ZenohTransport:
     """Transport over one Zenoh session; the interface of `bus.transport.Transport`.
 
@@ -208,6 +214,15 @@ class ZenohTransport:
                           ResourceWarning, stacklevel=2)
 
     def _declare_publisher(self, bus_key: str) -> zenoh.Publisher | None:
+        # A key Zenoh would fan out (a wildcard) or cannot take (a lone surrogate; one so long that its Rust side
+        # panics, a BaseException no caller catches) is refused here, naming it.
+        try:
+            bus_key.encode()
+        except UnicodeEncodeError:
+            raise TransportError(f"publish on {bus_key!r}: the key is not valid UTF-8") from None
+        if len(bus_key) > MAX_KEY_CHARS or any(c in bus_key for c in "*$?#"):
+            raise TransportError(f"publish on {bus_key[:80]!r}: expected a key without wildcards (* $ ? #) and "
+                                 f"at most {MAX_KEY_CHARS} characters, got {len(bus_key)}")
         urgent = bus_key.endswith(URGENT_SUFFIXES)
         command = bus_key.endswith(COMMAND_SUFFIXES)
         priority = zenoh.Priority.REAL_TIME if urgent else (
@@ -227,6 +242,10 @@ class ZenohTransport:
                     )
                 except zenoh.ZError as exc:
                     raise TransportError(f"publisher for {bus_key!r}: {_zenoh_message(exc)}") from None
+                if len(self._publishers) >= MAX_PUBLISHERS:   # keys without end (a sender's bug): the oldest goes
+                    old_key = next(iter(self._publishers))
+                    with contextlib.suppress(zenoh.ZError):
+                        self._publishers.pop(old_key).undeclare()
                 self._publishers[bus_key] = publisher
         return publisher
 

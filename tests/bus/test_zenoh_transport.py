@@ -263,3 +263,22 @@ def test_close_is_idempotent(pair: tuple[ZenohTransport, ZenohTransport]) -> Non
     a.publish(key("a1", "sensors"), example(m.SensorFrame))  # like in-process: a no-op after close
     with pytest.raises(TransportError, match="closed"):
         a.subscribe(key("a1", "events"), m.Event)
+
+
+def test_bad_keys_and_payloads_are_transport_errors_and_the_publisher_cache_is_bounded(
+        pair: tuple[ZenohTransport, ZenohTransport], monkeypatch) -> None:
+    # found by fuzzing (2026-12-25): a wildcard key fanned out to every inbox, a 65k-character key panicked in
+    # Rust (a BaseException), a lone surrogate raised UnicodeEncodeError, non-bytes payloads a bare TypeError, and
+    # 20,000 distinct keys grew the publisher cache and each later declaration without bound
+    import bus.zenoh_transport as zt
+
+    a, _ = pair
+    for bad_key, payload in (("locokit/a1/**", b"{}"), ("locokit/a1/" + "x" * 70_000, b"{}"),
+                             ("locokit/a1/\udc80", b"{}"), ("locokit/a1/twist", "text"),
+                             ("locokit/a1/twist", None)):
+        with pytest.raises(TransportError):
+            a.publish_payload(bad_key, payload)
+    monkeypatch.setattr(zt, "MAX_PUBLISHERS", 8)
+    for k in range(20):
+        a.publish_payload(f"locokit/a1/k{k}", b"{}")
+    assert len(a._publishers) <= 8
