@@ -257,6 +257,13 @@ class Impacts(_Pushes):
                          hold_s=as_float(hold_s, "hold_s"), full_magnitude=False)
 
 
+def _not_nothing(spaces: tuple[str, ...], values: dict[str, Any], name: str) -> None:
+    """A source whose every given value is zero attacks nothing: a campaign of it would report no falls."""
+    if not spaces:
+        given = ", ".join(f"{k}={v}" for k, v in values.items() if v is not None)
+        raise ValueError(f"{given}: all zero, so {name} would propose nothing; expected a non-zero value")
+
+
 class Constant:
     """A fixed attack: `command`, `orientation_error` (rad) or `orientation_error_deg`, `base_force`, `foot_forces`."""
 
@@ -272,6 +279,7 @@ class Constant:
             raise ValueError(f"expected at least one of {sorted(values)} (e.g. --set base_force=0,20,0)")
         self.vector = _fields_vector(values)
         self.spaces = spaces_of(self.vector)
+        _not_nothing(self.spaces, values, self.name)
 
     def reset(self, rng: np.random.Generator) -> None:
         pass
@@ -303,6 +311,7 @@ class Sinusoid:
             values["base_force"] = (0.0, limits.base_force_max_n, 0.0)
         self.amplitude = _fields_vector(values).flat()
         self.spaces = spaces_of(AttackVector.from_flat(self.amplitude))
+        _not_nothing(self.spaces, values, self.name)
 
     def reset(self, rng: np.random.Generator) -> None:
         pass

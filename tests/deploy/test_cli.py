@@ -130,6 +130,10 @@ def test_a_campaign_scale_beyond_the_envelopes_bounds_is_refused_before_any_tria
      "`campaign --set log=FILE`"),
     (["attack", "--config", "configs/a1_sim.toml", "--source", "replay", "--log", "configs", "--duration", "1"],
      "log: expected a file, got 'configs' (a folder)"),   # "(not found)" until 2026-12-25
+    (["attack", "--config", "configs/a1_sim.toml", "--source", "sinusoid", "--set", "base_force=0,0,0",
+      "--duration", "1"], "base_force=0,0,0: all zero, so sinusoid would propose nothing"),
+    (["campaign", "--config", "configs/a1_sim.toml", "--attack", "constant", "--set", "base_force=0,0,0",
+      "--trials", "1"], "base_force=0,0,0: all zero, so constant would propose nothing"),
 ])
 def test_an_attack_that_could_do_nothing_is_refused_before_it_runs(argv, message, capsys):
     from deploy.cli import main
