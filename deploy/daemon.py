@@ -381,12 +381,10 @@ class Daemon:
             self._operator_request(req, t)
         self._mode_requests(t)
         tick, n = self._refused
-        if tick == self.tick_count and n > REFUSED_EVENTS_PER_TICK:
-            self._refused = (tick, 0)   # the summary itself is not counted
-            self._event(Event(t=t, tick=tick, kind="refused", rule="flood",
-                              detail=f"{n - REFUSED_EVENTS_PER_TICK} more requests refused in this tick, not listed "
-                                     f"(the first {REFUSED_EVENTS_PER_TICK} are)"))
-            self._refused = (tick, REFUSED_EVENTS_PER_TICK + 1)
+        if tick == self.tick_count and n > REFUSED_EVENTS_PER_TICK:   # the summary itself is not throttled
+            self._emit(Event(t=t, tick=tick, kind="refused", rule="flood",
+                             detail=f"{n - REFUSED_EVENTS_PER_TICK} more requests refused in this tick, not listed "
+                                    f"(the first {REFUSED_EVENTS_PER_TICK} are)"))
         for p in self._perturbation_inbox.take():
             if self._apply_wrench is None:
                 if self.stack.publish_inputs:  # in process, and the bridge cannot apply it
@@ -581,6 +579,9 @@ class Daemon:
             self._refused = (event.tick, n)
             if n > REFUSED_EVENTS_PER_TICK:
                 return
+        self._emit(event)
+
+    def _emit(self, event: Event) -> None:
         log.info("event %s %s %s", event.kind, event.rule, event.detail)
         self.stats.record_event(event)
         self._monitor.publish(self._key["events"], event)

@@ -301,10 +301,15 @@ class McapRecorder:
             _, err = self._proc.communicate(timeout=5)
         except subprocess.TimeoutExpired:
             return "no answer"
+        return self._exit_reason(err)
+
+    def _exit_reason(self, err: bytes) -> str:
+        """Why the writer ended: its error's last line (a traceback's frames above it are the writer's), or how."""
         text = err.decode(errors="replace").strip()
         if not text:
-            return f"exit status {self._proc.returncode}"
-        last = text.splitlines()[-1]   # a traceback's last line is the error; the frames above are the writer's
+            code = self._proc.returncode
+            return f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+        last = text.splitlines()[-1]
         return last.split(": ", 1)[1] if last.startswith("bus.errors.") and ": " in last else last[-2000:]
 
     def close(self) -> None:
@@ -336,10 +341,7 @@ class McapRecorder:
             self.error = self.error or (f"the log writer did not finish the file in {CLOSE_S:g} s and was killed "
                                         "(`locokit log recover` repairs it)")
         if self._proc.returncode != 0 and not self.error:
-            text = err.decode(errors="replace").strip().splitlines()
-            code = self._proc.returncode
-            how = f"killed by signal {-code}" if code < 0 else f"exit status {code}"
-            self.error = f"the log writer failed ({how}){': ' + text[-1][-2000:] if text else ''}"
+            self.error = f"the log writer failed: {self._exit_reason(err)}"
         if self.error:
             log.error("log %s is incomplete: %s", self.path, self.error)
 

@@ -322,7 +322,7 @@ class CanBridge:
         for i, j in enumerate(self.joint_names):
             if replies[j]:
                 # Replies carry no sequence number: with more than were owed, which one answers the poll is not
-                # known, so none of them is taken as the joint's state (once open; the read counts as a miss).
+                # known, so none of them is taken as the joint's state (once open; the read neither answers nor misses).
                 self._surplus[i] = self._opened and len(replies[j]) > max(0, int(self._outstanding[i]))
                 plausible = [r for r in replies[j] if not self._opened or self._within_travel(i, r)]
                 if plausible and not self._surplus[i]:
