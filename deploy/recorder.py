@@ -33,6 +33,9 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
     keys: dict[str, int] = {}
     failed: list[str] = []   # why the file could not be written on (a full disk): the recording ends there
 
+    def cannot_write(exc: OSError) -> str:
+        return f"{out}: cannot write ({exc.strerror or exc}) after {file.messages} messages"
+
     def on_payload(key: str, payload: bytes) -> None:
         stamp = int((time.monotonic() - t0) * 1e9)
         with lock:
@@ -40,7 +43,7 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
                 try:
                     file.add(key, stamp, payload)
                 except OSError as exc:
-                    failed.append(f"{out}: cannot write ({exc.strerror or exc}) after {file.messages} messages")
+                    failed.append(cannot_write(exc))
                     stop.set()
                     return
                 keys[key] = keys.get(key, 0) + 1
@@ -56,7 +59,7 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
                     try:
                         file.flush_if_due()
                     except OSError as exc:
-                        failed.append(f"{out}: cannot write ({exc.strerror or exc}) after {file.messages} messages")
+                        failed.append(cannot_write(exc))
                         break
         except KeyboardInterrupt:  # Ctrl-C / SIGTERM: a clean end of the file
             pass

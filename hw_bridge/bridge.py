@@ -294,8 +294,9 @@ class CanBridge:
         m = self.config.motors[joint]
         return f"motor {joint} (bus {m.bus}, id {m.can_id})"
 
-    def _joint_q(self) -> np.ndarray:
-        return self._dir * self._p / self._gear + self._offset
+    def _joint_q(self, i: int | slice = slice(None), p: float | np.ndarray | None = None) -> np.ndarray:
+        """Joint angles of motors i from motor positions p (default: the last taken replies)."""
+        return self._dir[i] * (self._p[i] if p is None else p) / self._gear[i] + self._offset[i]
 
     def _send(self, frames: dict[str, bytes]) -> float:
         self._sent_at = self.bus.send(frames)
@@ -339,7 +340,7 @@ class CanBridge:
                             self._late_s[i] = late
 
     def _within_travel(self, i: int, r: Reply) -> bool:
-        q = self._dir[i] * r.p / self._gear[i] + self._offset[i]
+        q = self._joint_q(i, r.p)
         lo, hi = self._range[i]
         if lo - TRAVEL_SLACK_RAD <= q <= hi + TRAVEL_SLACK_RAD:
             return True

@@ -151,11 +151,31 @@ def test_frames_that_cannot_advance_the_filter_make_it_unhealthy_and_never_raise
             f = dataclasses.replace(f, t=float("nan"))
         if (k == 100 and bad == "accel_huge_once") or (k >= 100 and bad == "accel_huge_always"):
             f = dataclasses.replace(f, accel=np.array([1e18 if bad == "accel_huge_once" else 1e200, 0.0, 9.8]))
-        out.append(est.update(f))   # a LinAlgError on every frame after a 1e18 m/s^2 sample until now
+        out.append(est.update(f))   # never raises: a wild sample leaves the filter lost, and it says so
     assert out[99].healthy and not out[-1].healthy
     last = out[-1]
     assert np.all(np.isfinite(last.base_lin_vel_world)) and np.all(last.velocity_std >= 0)
     assert est.diagnosis()
+
+
+def test_a_step_the_filter_cannot_take_is_rolled_back_and_the_next_frames_step_on(cfg):
+    # The fuzzer's 1e18 m/s^2 sample made the update's covariance singular, and every later update raised
+    # LinAlgError out of the daemon's tick; here the update raises once, as it did there.
+    clean, dirty = make_estimator(cfg), make_estimator(cfg)
+    real, calls = dirty.filter.update, []
+
+    def singular_once(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 100:
+            raise np.linalg.LinAlgError("Singular matrix")
+        return real(*args, **kwargs)
+
+    dirty.filter.update = singular_once
+    for f in _frames(cfg, 3.0):
+        a, b = clean.update(f), dirty.update(f)
+    assert len(calls) > 100
+    assert b.healthy and b.rejected == 1 and a.rejected == 0
+    np.testing.assert_allclose(b.base_lin_vel_world, a.base_lin_vel_world, atol=0.02)
 
 
 def test_legs_that_contradict_the_imu_make_it_unhealthy_and_the_daemon_damps(cfg):
