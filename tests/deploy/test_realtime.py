@@ -6,10 +6,17 @@ import json
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
+
+from bus import topics
+from bus.messages import JointCommand, SensorFrame
+from bus.zenoh_transport import ZenohTransport
 from deploy.config import load_run_config
 from deploy.runner import run_daemon
+from tests.deploy.processes import locokit, stop, wait_for, write_config
 from tests.docs_fields import undocumented
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -46,3 +53,36 @@ def test_daemon_and_sim_process_stand_the_a1_over_zenoh(tmp_path):
     rep = json.loads(report.read_text())
     assert rep["commands"] >= 200 and rep["rejected_commands"] == 0, err
     assert not undocumented(rep, "cli.md")   # `locokit sim --report-json`
+
+
+def test_sim_process_takes_every_command_in_order_so_a_refused_one_never_hides_a_good_one(tmp_path):
+    # Each good command is followed at once by one the bridge refuses (q_des beyond any joint's). With only the
+    # newest command kept, the refused one pushed the good one out: the sim took almost none and timed out while
+    # commands came every tick.
+    cfg_path, report = write_config(tmp_path), tmp_path / "sim.json"
+    cfg = load_run_config(cfg_path)
+    sim = locokit("sim", "--config", str(cfg_path), "--duration", "60", "--report-json", str(report))
+    bus = ZenohTransport(cfg.bus.daemon)   # in the daemon's place, where the sim connects
+    try:
+        key = topics.key(cfg.robot_id, "joint_command")
+        frames = []
+        inbox = bus.subscribe(topics.key(cfg.robot_id, "sensors"), SensorFrame, "latest")
+        inbox.listener = frames.append
+        wait_for(lambda: frames, 30, "the sim's sensor frames")
+        names, n = cfg.robot.joint_names, len(cfg.robot.joint_names)
+        q = np.array([cfg.robot.default_joint_angles[j] for j in names])
+
+        def command(tick, q_des):
+            return JointCommand(t=0.0, tick=tick, joint_names=names, q_des=q_des, dq_des=np.zeros(n),
+                                kp=np.full(n, 20.0), kd=np.full(n, 0.5), tau_ff=np.zeros(n))
+        sent = 150
+        for k in range(sent):
+            bus.publish(key, command(2 * k, q))
+            bus.publish(key, command(2 * k + 1, np.full(n, 1e6)))
+            time.sleep(0.02)
+        time.sleep(0.5)
+    finally:
+        bus.close()
+        err = stop(sim)
+    rep = json.loads(report.read_text())
+    assert rep["commands"] >= 0.9 * sent and rep["rejected_commands"] >= 0.9 * sent, (rep, err)
