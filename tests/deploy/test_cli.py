@@ -55,14 +55,17 @@ def test_lockstep_run_writes_a_summary_and_a_log_that_reads_back(tmp_path):
     assert s["log_messages"] == sum(n for topic, n in counts.items() if "/foxglove/" not in topic)
 
 
-def test_help_explains_every_command():
-    from deploy.cli import COMMANDS
+def test_help_explains_every_command(capsys):
+    from deploy.cli import COMMANDS, main
 
+    # In this process (a subprocess each took 54 s, most of it imports); the entry point itself is run below.
     for command in COMMANDS:
-        r = _locokit(command, "--help")
-        assert r.returncode == 0 and "usage: locokit" in r.stdout, (command, r.stderr)
+        with pytest.raises(SystemExit) as done:
+            main([command, "--help"])
+        out = capsys.readouterr().out
+        assert done.value.code == 0 and out.startswith(f"usage: locokit {command}"), (command, out)
     r = _locokit("--help")
-    assert all(c in r.stdout for c in COMMANDS)
+    assert r.returncode == 0 and all(c in r.stdout for c in COMMANDS)
 
 
 def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
