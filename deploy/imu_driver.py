@@ -1,6 +1,6 @@
 """`locokit imu-driver`: a serial MIP IMU read by `SerialImu` and published as `ImuSample` on the bus.
 
-The hardware bridge then reads it with `[imu] source = "bus"` (hw_bridge/imu_bus.py), so the
+The hardware bridge then reads it with `[can.imu] source = "bus"` (hw_bridge/imu_bus.py), so the
 serial port can sit in another process or on another host than the daemon. docs/imu.md.
 
 A reading with a NaN or infinite value, or one already stale (its quaternion stopped coming), is

@@ -1,7 +1,8 @@
-"""The IMU input's config (`[imu]` or `[can.imu]` of a hardware run config) and the source registry.
+"""The IMU input's config (`[can.imu]` of a hardware run config, or `[imu]` of a file for `locokit imu-driver`
+alone) and the source registry.
 
 ```toml
-[imu]
+[can.imu]
 source = "mip_serial"          # "bus": ImuSample on locokit/<robot_id>/imu; "mip_serial": a MIP device
 port = "/dev/ttyACM0"          # a device path or a pyserial URL (mip_serial)
 baud = 115200
@@ -69,7 +70,7 @@ def imu_table(doc: Mapping[str, Any], where: str) -> str:
         return "can.imu"
     if "imu" in doc:
         return "imu"
-    raise ConfigError(f"{where}: missing required section [imu] (or [can.imu])")
+    raise ConfigError(f"{where}: missing required section [can.imu] (or, in a file for the imu-driver alone, [imu])")
 
 
 def imu_config_from(doc: Mapping[str, Any], where: str) -> ImuConfig:

@@ -16,6 +16,7 @@ import contextlib
 import errno
 import math
 import os
+import sys
 import threading
 import time
 import tty
@@ -175,7 +176,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         import serial
 
-        dev = serial.serial_for_url(args.port, baudrate=args.baud)
+        try:
+            dev = serial.serial_for_url(args.port, baudrate=args.baud)
+        except (serial.SerialException, ValueError) as exc:   # no such device, busy, a bad URL or baud rate
+            print(f"python -m hw_bridge.imu_emulated: cannot open --port {args.port}: {exc}", file=sys.stderr)
+            return 2
         write, close = dev.write, dev.close
     emulator = EmulatedMipImu(write, MOTIONS[args.motion](), rate_hz=args.rate_hz, layout=args.layout)
     try:

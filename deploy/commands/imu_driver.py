@@ -14,14 +14,15 @@ def parser() -> argparse.ArgumentParser:
         prog="locokit imu-driver",
         description="Read a MicroStrain MIP IMU (3DM-GX5 / CV7 class) on a serial port and publish each reading, "
         "converted to the base frame by the config's mounting, as ImuSample on locokit/<robot_id>/imu over Zenoh. "
-        "The IMU table is the run config's [imu] (or [can.imu]); the session is [bus.imu_driver], else a peer "
-        "that connects to the daemon. A hardware bridge reads it with [imu] source = \"bus\". See docs/imu.md; "
+        "The IMU table is the run config's [can.imu] (or a driver-only file's [imu]); the session is "
+        "[bus.imu_driver], else a peer that connects to the daemon. A hardware bridge reads it with [can.imu] "
+        "source = \"bus\". See docs/imu.md; "
         "`python -m hw_bridge.imu_emulated --pty` is a device to try it on. Exits 1 if the run published no "
         "samples or had no fresh one for more than half of it.",
     )
     add_config_argument(p)
-    p.add_argument("--port", help="serial device or pyserial URL (default: [imu].port)")
-    p.add_argument("--baud", type=positive_int, help="baud rate (default: [imu].baud)")
+    p.add_argument("--port", help="serial device or pyserial URL (default: the IMU table's port)")
+    p.add_argument("--baud", type=positive_int, help="baud rate (default: the IMU table's baud)")
     p.add_argument("--duration", type=positive_float, help="seconds to run (default: until Ctrl-C)")
     return p
 

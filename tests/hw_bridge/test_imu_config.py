@@ -42,7 +42,7 @@ def test_the_table_may_sit_under_can_but_not_in_both_places():
     assert imu_config_from({"can": {"imu": {"source": "bus"}}}, "run.toml").source == "bus"
     with pytest.raises(ConfigError, match=r"both \[imu\] and \[can.imu\]"):
         imu_config_from({"imu": {"source": "bus"}, "can": {"imu": {"source": "bus"}}}, "run.toml")
-    with pytest.raises(ConfigError, match=r"run.toml: missing required section \[imu\]"):
+    with pytest.raises(ConfigError, match=r"run.toml: missing required section \[can.imu\]"):
         imu_config_from({"can": {}}, "run.toml")
 
 

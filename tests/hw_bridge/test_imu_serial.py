@@ -135,3 +135,9 @@ def test_a_port_that_fails_while_reading_is_counted_not_raised_and_close_returns
 def test_emulator_entry_point_writes_to_a_pyserial_url(capsys):
     assert main(["--port", "loop://", "--rate-hz", "1000", "--duration-s", "0.05"]) == 0
     assert "samples written" in capsys.readouterr().out
+
+
+def test_emulator_on_a_port_that_cannot_open_says_so_in_one_line(capsys):
+    assert main(["--port", "/dev/does-not-exist"]) == 2   # a traceback until 2026-12-25
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot open --port /dev/does-not-exist" in err[0]
