@@ -34,6 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bus.errors import BridgeError  # noqa: E402
 from bus.messages import JointCommand  # noqa: E402
 from bus.zenoh_transport import ZenohTransport  # noqa: E402
 from deploy.config import load_run_config  # noqa: E402
@@ -85,8 +86,7 @@ def main() -> int:
     pose = np.array([cfg.robot.default_joint_angles[j] for j in names])
     tick_to_last = []
     try:
-        time.sleep(2.0)          # the emulator's start-up (imports, model)
-        bridge.open()
+        _when_emulator_answers(emu, bridge.open)
         bridge.activate()
         for k in range(50):      # warm-up: one second
             bridge.read()
@@ -144,6 +144,19 @@ def main() -> int:
     return 0
 
 
+def _when_emulator_answers(emu: subprocess.Popen, start, within_s: float = 60.0):
+    """start(), again while it is refused because no motor answered: the emulator is still starting (its imports
+    and model took 2 to 4 s here, by load). The refusal comes before any motor is enabled, so a retry is clean."""
+    deadline = time.monotonic() + within_s
+    while True:
+        try:
+            return start()
+        except BridgeError as exc:
+            if "no motor was enabled" not in str(exc) or emu.poll() is not None or time.monotonic() > deadline:
+                raise
+            time.sleep(0.5)
+
+
 def _emulator(cfg_path: Path, duration_s: float, report_path: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "deploy", "emulate-can", "--config", str(cfg_path), "--duration",
                              str(duration_s), "--report-json", str(report_path)], cwd=ROOT,
@@ -165,8 +178,8 @@ def _daemon_walk(cfg_path: Path, duration_s: float, report_path: Path, poll_lead
     cfg = dataclasses.replace(cfg, can=dataclasses.replace(cfg.can, poll_lead_s=poll_lead_s))
     emu = _emulator(cfg_path, duration_s + 40, report_path)
     try:
-        time.sleep(2.0)
-        summary = run_daemon(cfg, lockstep=False, duration_s=duration_s + 2.0, twist=(0.4, 0.0, 0.0))
+        summary = _when_emulator_answers(emu, lambda: run_daemon(cfg, lockstep=False, duration_s=duration_s + 2.0,
+                                                                  twist=(0.4, 0.0, 0.0)))
     finally:
         emu.terminate()
         emu.wait(timeout=30)
