@@ -220,7 +220,7 @@ class Daemon:
         # A later run() continues on the period grid: its first tick is one period after the last one,
         # not a second tick at the same instant (or, on the wall clock, now if that is later).
         t0 = clock.now() if self._next_deadline is None else max(self._next_deadline, clock.now())
-        if self.tick_count == 0:  # a later run() continues where the last one left off
+        if self.tick_count == 0 and self.target_mode != "idle":  # a later run() continues where it left off; idle
             first = "stand" if self.target_mode == "walk" else self.target_mode
             self._request(first, f"startup (--mode {self.target_mode})")
         # A bridge that polls its motors (the CAN bridge) may be asked ahead of the tick, so that the tick finds

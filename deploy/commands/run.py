@@ -91,7 +91,7 @@ def format_summary(s: dict) -> str:
         lines.append("  dropped messages beyond an inbox's limit between two ticks (the oldest): "
                      + ", ".join(f"{k} {n}" for k, n in dropped.items()))
     if s["log"]:
-        lines.append(f"  log: {s['log']} ({s['log_messages']} messages)"
+        lines.append(f"  log: {s['log']} ({s['log_messages']} bus messages, and their Foxglove twins)"
                      + (f"; INCOMPLETE: {s['log_error']}" if s.get("log_error") else ""))
     return "\n".join(lines)
 

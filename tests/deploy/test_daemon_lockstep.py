@@ -78,6 +78,12 @@ def test_simulated_clock_does_not_drift_over_10000_ticks(cfg):
     np.testing.assert_array_equal(times, np.arange(10_000) * 0.02)
 
 
+def test_a_daemon_started_in_idle_stays_idle_without_refusing_itself(cfg):
+    daemon, s = _run(cfg, 0.2, mode="idle")
+    assert daemon.mode == "idle"
+    assert s["events"] == []   # a "refused mode idle: already in idle" event at start-up until 2026-12-25
+
+
 def test_damp_is_left_only_by_an_operator_reset(cfg):
     events: list[Event] = []
     key = topics.key("a1", "mode")
