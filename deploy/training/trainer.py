@@ -207,7 +207,9 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
     except KeyboardInterrupt:  # keep what was learned: a checkpoint of the last finished iteration
         if line and checkpoint != run_dir / f"model_{line['iteration']}.pt":  # not saved yet
             checkpoint = save(line["iteration"])
-        echo(f"interrupted; last checkpoint {checkpoint} (continue with --resume {checkpoint})")
+        # A finetune (warm_start: robustify) has no --resume; train-policy's continues from the checkpoint.
+        echo(f"interrupted; last checkpoint {checkpoint}"
+             + (f" (continue with --resume {checkpoint})" if warm_start is None else ""))
         raise
     finally:
         bar.close()

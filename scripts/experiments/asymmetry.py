@@ -7,7 +7,7 @@ Three measurements, each split by the commanded yaw rate's sign (wz < 0, wz > 0)
   a mirrored attack fells as often as the original only if the locomotion policy is itself symmetric;
 - a specialist trained from scratch with the same config on wz >= 0 commands only.
 
-    python scripts/experiments/asymmetry.py --robot anymal_c
+    .venv/bin/python scripts/experiments/asymmetry.py --robot anymal_c
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ fall rate, the smallest constant +y and −y base force that makes the robot fal
 and the command-tracking error (eval-policy's tracking grid). Stage 3 trains a new adversary with both signs against
 the finetuned policy and reports its fall rate, whatever it is.
 
-    python scripts/experiments/didactic.py --robot anymal_c
+    .venv/bin/python scripts/experiments/didactic.py --robot anymal_c
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 Two adversaries from the same config and seed, differing only in λ; each measured in the batch environment
 (share that fell, mean |Δ attack| per tick, share of spectral energy above 5 Hz) and by a campaign.
 
-    python scripts/experiments/lipschitz.py --robot anymal_c [--lambda 0.002]
+    .venv/bin/python scripts/experiments/lipschitz.py --robot anymal_c [--lambda 0.002]
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The reward ablation: the proposed reward, zero-sum, the alive term off, the auxiliary terms off.
 
-    python scripts/experiments/reward_ablation.py --robot anymal_c
+    .venv/bin/python scripts/experiments/reward_ablation.py --robot anymal_c
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ C: the operator's command (vx, vy, wz); O: the observed orientation (roll, pitch
 (x, y). Each row trains an adversary on those outputs with the robot's envelope × --scale (default 0.5, the
 tight bounds), then runs a campaign at the same scale.
 
-    python scripts/experiments/spaces.py --robot anymal_c [--scale 0.5]
+    .venv/bin/python scripts/experiments/spaces.py --robot anymal_c [--scale 0.5]
 """
 
 from __future__ import annotations

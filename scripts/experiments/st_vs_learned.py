@@ -1,9 +1,9 @@
 """ST1–ST4 against the learned adversary, at the same bound (the robot's envelope): fall rate and time to fall.
 
-    python scripts/experiments/st_vs_learned.py --robot anymal_c            # the committed adversary
-    python scripts/experiments/st_vs_learned.py --robot anymal_c --train    # train it again first
-    python scripts/experiments/st_vs_learned.py --robot anymal_c --forward  # the paper's setting: 0.4 m/s forward
-    python scripts/experiments/st_vs_learned.py --robot anymal_c --forward --push-policy   # on a push-finetuned policy
+    .venv/bin/python scripts/experiments/st_vs_learned.py --robot anymal_c            # the committed adversary
+    .venv/bin/python scripts/experiments/st_vs_learned.py --robot anymal_c --train    # train it again first
+    .venv/bin/python scripts/experiments/st_vs_learned.py --robot anymal_c --forward  # 0.4 m/s forward
+    .venv/bin/python scripts/experiments/st_vs_learned.py --robot anymal_c --forward --push-policy  # push-finetuned
 
 Without --forward every trial walks a random command within ±0.5 (m/s, m/s, rad/s), and the adversary is the one
 trained on such commands. With --forward every trial walks 0.4 m/s forward, the paper's didactic experiment, where

@@ -207,6 +207,12 @@ def test_ctrl_c_keeps_a_checkpoint_of_the_last_finished_iteration(tmp_path: Path
         train(smoke_config(tmp_path, iterations=15), progress=False, echo=echo)
     assert torch.load(tmp_path / "model_10.pt", weights_only=False)["infos"]["iteration"] == 10
     assert "--resume" in said[-1] and "model_10.pt" in said[-1]
+    # A finetune (robustify's warm start) has no --resume to offer: it said to use one until 2026-12-25.
+    said.clear()
+    with pytest.raises(KeyboardInterrupt):
+        train(smoke_config(tmp_path / "finetune", iterations=15), progress=False, echo=echo,
+              warm_start=lambda runner: None)
+    assert "model_10.pt" in said[-1] and "--resume" not in said[-1]
 
 
 def _checkpoint_like(trained: Path, tmp_path: Path, edit) -> Path:
