@@ -127,7 +127,7 @@ def _zenoh_message(exc: Exception) -> str:
 # Publishers kept per key: each is declared once and reused, but a sender of ever new keys must not grow the cache
 # (and every later declaration's cost) without bound.
 MAX_PUBLISHERS = 1024
-MAX_KEY_CHARS = 1024
+MAX_KEY_CHARS = 1024   # a key much longer made Zenoh's Rust side panic (a BaseException no caller catches)
 
 class ZenohTransport:
     """Transport over one Zenoh session; the interface of `bus.transport.Transport`.

@@ -220,7 +220,8 @@ class Daemon:
         # A later run() continues on the period grid: its first tick is one period after the last one,
         # not a second tick at the same instant (or, on the wall clock, now if that is later).
         t0 = clock.now() if self._next_deadline is None else max(self._next_deadline, clock.now())
-        if self.tick_count == 0 and self.target_mode != "idle":  # a later run() continues where it left off; idle
+        # The first run() asks for the target mode (a later one continues); the daemon starts in idle already.
+        if self.tick_count == 0 and self.target_mode != "idle":
             first = "stand" if self.target_mode == "walk" else self.target_mode
             self._request(first, f"startup (--mode {self.target_mode})")
         # A bridge that polls its motors (the CAN bridge) may be asked ahead of the tick, so that the tick finds
@@ -304,9 +305,8 @@ class Daemon:
             frame, q, dq, truth, estimate = sensed.frame, sensed.q, sensed.dq, sensed.truth, sensed.estimate
             self._operator_inputs(t)
             if wd is not None:
-                self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator), t)
-                if self.mode != "damp" and (shared := self.gate.shared_operator_id(t)):
-                    self._trip("heartbeat", t, detail=shared)
+                self._check(wd.check_heartbeat(self.gate.heartbeat_age(t), self.gate.operator,
+                                               self.gate.shared_operator_id(t)), t)
                 self._check(wd.check_overruns(), t)
             self._attack_step(t, truth)
             if frame is None or self.mode == "damp":

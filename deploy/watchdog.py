@@ -175,13 +175,14 @@ class Watchdog:
             return Trip("overrun", n, limit, f"{n} ticks in a row missed their deadline")
         return None
 
-    def check_heartbeat(self, age_s: float | None, operator: str) -> Trip | None:
-        """`age_s`: since the operator's last heartbeat arrived (None: no console in charge)."""
+    def check_heartbeat(self, age_s: float | None, operator: str, shared: str = "") -> Trip | None:
+        """`age_s`: since the operator's last heartbeat arrived (None: no console in charge). `shared`: why the
+        operator's heartbeats seem to come from two consoles ('' if not): then neither has a dead-man."""
         limit = self.config.heartbeat_timeout_s
         if age_s is not None and age_s >= limit:
             return Trip("heartbeat", age_s, limit,
                         f"no heartbeat from operator console {operator!r} for {age_s * 1e3:.0f} ms")
-        return None
+        return Trip("heartbeat", 0.0, 0.0, shared) if shared else None
 
     # -- motion ----------------------------------------------------------------------------
     def _attitude(self, estimate) -> list[Trip]:

@@ -208,7 +208,8 @@ class LegOdometryEstimator:
     def _estimate(self, frame: SensorFrame, gated: int) -> StateEstimate:
         ekf, health = self.filter, self.config.health
         vel_std = ekf.velocity_std
-        # (a step that left the filter non-finite was rolled back, so the state here is finite)
+        # A step that left the filter unusable was rolled back, so finite() below holds; it stays as a last
+        # defence (about a microsecond) because healthy is what the watchdog trusts.
         healthy = bool(0 <= self._nis_mean <= health.divergence_nis and self._all_gated_s < health.gate_timeout_s
                        and max(vel_std.tolist()) <= health.max_velocity_std and self._stalled < STALL_FRAMES
                        and ekf.finite())

@@ -187,6 +187,10 @@ def test_two_consoles_sending_heartbeats_under_one_id_are_told_apart_from_one_th
         gate.heard("pad", 1.0 + 0.02 * k, seq)
     assert "two consoles send heartbeats as 'pad'" in gate.shared_operator_id(1.2)
     assert gate.shared_operator_id(1.2 + 3.0) == ""   # older than the window: gone
+    wd = watchdog(heartbeat_timeout_s=0.25)   # the heartbeat rule trips on it, though the heartbeats are fresh
+    trip = wd.check_heartbeat(gate.heartbeat_age(1.2), gate.operator, gate.shared_operator_id(1.2))
+    assert trip.rule == "heartbeat" and "two consoles" in trip.detail
+    assert wd.check_heartbeat(gate.heartbeat_age(1.2), gate.operator, gate.shared_operator_id(4.2)) is None
 
 
 def test_reset_is_refused_while_a_condition_persists():
