@@ -622,7 +622,7 @@ class Daemon:
                 attack_rate_limited=counts.rate_limited))
         if truth is not None:
             settled = self.mode == "stand" and t - self._stand_t0 >= self.robot.stand.ramp_s + SETTLE_S
-            fell = self.stats.record_truth(truth, self.mode, settled, self.robot.fall_tilt_rad)
+            fell = self.stats.record_truth(truth, t, self.mode, settled, self.robot.fall_tilt_rad)
             if fell is not None:
                 self._event(Event(t=t, tick=self.tick_count, kind="fall", rule=fell[0], value=fell[1],
                                   threshold=fell[2], detail="from ground truth"))

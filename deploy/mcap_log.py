@@ -133,6 +133,10 @@ class McapFile:
         else:
             self.flush_if_due()
 
+    def counts(self) -> dict[str, int]:
+        """Messages written per channel, the Foxglove twins' included: they sum to `messages`."""
+        return dict(self._seq)
+
     def flush_if_due(self) -> None:
         """Write the chunk in progress out if the last flush is `flush_interval_s` of wall time ago."""
         if time.monotonic() - self._flushed_wall >= self._flush_interval_s:

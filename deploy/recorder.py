@@ -30,7 +30,6 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
     file = McapFile(out, robot_id=cfg.robot_id, metadata=meta, base_frame=cfg.robot.model.base_link)
     lock = threading.Lock()
     t0 = time.monotonic()
-    keys: dict[str, int] = {}
     failed: list[str] = []   # why the file could not be written on (a full disk): the recording ends there
 
     def cannot_write(exc: OSError) -> str:
@@ -45,8 +44,6 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
                 except OSError as exc:
                     failed.append(cannot_write(exc))
                     stop.set()
-                    return
-                keys[key] = keys.get(key, 0) + 1
 
     transport = ZenohTransport(cfg.bus.recorder)
     try:
@@ -74,4 +71,4 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
     if failed:
         raise ConfigError(f"{failed[0]}; `locokit log recover {out}` saves what reached the disk")
     return {"log": str(out), "duration_s": time.monotonic() - t0, "messages": file.messages,
-            "topics": dict(sorted(keys.items()))}
+            "topics": dict(sorted(file.counts().items()))}

@@ -39,7 +39,8 @@ class RunStats:
         self._stand_z: list[float] = []
         self._z: list[float] = []
         self.fell = False
-        self.fall_time_s: float | None = None
+        self.fall_time_s: float | None = None        # on the sim's clock (truth.t)
+        self.fall_daemon_time_s: float | None = None  # on the daemon's clock, the events': in real time they differ
         self.fall_rule = ""
         self.fall_ang_vel_body: np.ndarray | None = None   # the base rate at the fall (ground truth)
         self.interrupted = False
@@ -63,9 +64,10 @@ class RunStats:
         self.events.append(event)
 
     def record_truth(
-        self, truth: GroundTruth, mode: str, stand_settled: bool, fall_tilt_rad: float
+        self, truth: GroundTruth, t: float, mode: str, stand_settled: bool, fall_tilt_rad: float
     ) -> tuple[str, float, float] | None:
-        """Accumulate base height and velocity; returns (rule, value, threshold) at the first fall."""
+        """Accumulate base height and velocity (`t`: the daemon's clock); returns (rule, value, threshold) at the
+        first fall."""
         z = float(truth.base_pos[2])
         self._z.append(z)
         self._all_vel.append(truth.base_lin_vel_body)
@@ -77,14 +79,15 @@ class RunStats:
         if self.fell:
             return None
         if truth.base_contact:
-            self.fell, self.fall_time_s, self.fall_rule = True, truth.t, "base_contact"
-            self.fall_ang_vel_body = truth.base_ang_vel_body.copy()
-            return ("base_contact", 1.0, 0.0)
-        if tilt > fall_tilt_rad:
-            self.fell, self.fall_time_s, self.fall_rule = True, truth.t, "tilt"
-            self.fall_ang_vel_body = truth.base_ang_vel_body.copy()
-            return ("tilt", tilt, fall_tilt_rad)
-        return None
+            fall = ("base_contact", 1.0, 0.0)
+        elif tilt > fall_tilt_rad:
+            fall = ("tilt", tilt, fall_tilt_rad)
+        else:
+            return None
+        self.fell, self.fall_rule = True, fall[0]
+        self.fall_time_s, self.fall_daemon_time_s = truth.t, t
+        self.fall_ang_vel_body = truth.base_ang_vel_body.copy()
+        return fall
 
     def summary(self, *, ticks: int, sim_time_s: float, wall_time_s: float) -> dict[str, Any]:
         periods = np.diff(np.asarray(self._starts)) if len(self._starts) > 1 else np.zeros(0)
@@ -99,6 +102,7 @@ class RunStats:
             "interrupted": self.interrupted,
             "fell": self.fell,
             "fall_time_s": self.fall_time_s,
+            "fall_daemon_time_s": self.fall_daemon_time_s,
             "fall_rule": self.fall_rule,
             "mean_base_velocity": np.mean(vel, axis=0).tolist() if vel else None,
             "mean_base_velocity_frame": "body, over walk ticks" if self._walk_vel else "body, over all ticks",

@@ -51,14 +51,20 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _fall_time(s: dict) -> str:
+    # In real time the sim's clock runs apart from the daemon's, on which the events below are stamped.
+    daemon, sim = s["fall_daemon_time_s"], s["fall_time_s"]
+    other = f"; {sim:.2f} s on the sim's clock" if abs(daemon - sim) >= 0.005 else ""
+    return f" at {daemon:.2f} s ({s['fall_rule']}{other})"
+
+
 def format_summary(s: dict) -> str:
     h, t = s["base_height_m"], s["timing"]
     vel = s["mean_base_velocity"]
     lines = [
         f"locokit run: {s['robot']} {'lockstep' if s['lockstep'] else 'real time'}, {s['ticks']} ticks, "
         f"{s['sim_time_s']:.2f} s on its clock in {s['wall_time_s']:.2f} s wall ({s['real_time_factor'] or 0:.1f}x)",
-        f"  final mode {s['final_mode']}; fell: {s['fell']}"
-        + (f" at {s['fall_time_s']:.2f} s ({s['fall_rule']})" if s["fell"] else ""),
+        f"  final mode {s['final_mode']}; fell: {s['fell']}" + (_fall_time(s) if s["fell"] else ""),
     ]
     if h["min"] is not None:
         line = f"  base height min {h['min']:.3f} max {h['max']:.3f} m"

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
@@ -53,6 +54,30 @@ def test_lockstep_run_writes_a_summary_and_a_log_that_reads_back(tmp_path):
     assert counts["locokit/a1/events"] == 2  # idle -> stand, stand -> walk (the config's trained policy)
     assert json.loads(meta["locokit"]["config"])["robot_id"] == "a1"
     assert s["log_messages"] == sum(n for topic, n in counts.items() if "/foxglove/" not in topic)
+
+
+def test_a_real_time_fall_is_printed_on_the_events_clock_with_the_sims_beside_it():
+    # a sim in its own process keeps its own clock: "fell at 0.68 s" beside a 0.96 s fall event, until 2026-12-25
+    from bus.messages import GroundTruth
+    from deploy.commands.run import format_summary
+    from deploy.run_stats import RunStats
+
+    def summary(daemon_t: float, sim_t: float) -> tuple[dict, str]:
+        stats = RunStats(0.02)
+        zero = np.zeros(3)
+        truth = GroundTruth(t=sim_t, tick=0, base_pos=np.array([0.0, 0.0, 0.1]), base_quat=np.array([1.0, 0, 0, 0]),
+                            base_lin_vel_world=zero, base_lin_vel_body=zero, base_ang_vel_body=zero,
+                            foot_names=("a", "b", "c", "d"), foot_contact=np.ones(4, bool), base_contact=True)
+        assert stats.record_truth(truth, daemon_t, "idle", False, 1.0) == ("base_contact", 1.0, 0.0)
+        s = stats.summary(ticks=1, sim_time_s=1.0, wall_time_s=1.0) | {"robot": "a1", "lockstep": False,
+                                                                        "final_mode": "damp", "log": None}
+        return s, format_summary(s)
+
+    s, text = summary(0.96, 0.68)
+    assert (s["fall_time_s"], s["fall_daemon_time_s"]) == (0.68, 0.96)
+    assert "fell: True at 0.96 s (base_contact; 0.68 s on the sim's clock)" in text
+    _, lockstep = summary(0.68, 0.6800000000000005)   # one clock: one time
+    assert "fell: True at 0.68 s (base_contact)" in lockstep and "sim's clock" not in lockstep
 
 
 def test_help_explains_every_command(capsys):

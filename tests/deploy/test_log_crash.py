@@ -70,7 +70,7 @@ def test_locokit_record_records_every_process_on_the_bus(tmp_path):
         status = probe.watch("status", Status)
         wait_for(lambda: len(status) > 50, 60, "the daemon running")
         recorder = locokit("record", "--config", str(cfg), "--out", str(out), "--duration", "3")
-        _, stderr = recorder.communicate(timeout=60)
+        stdout, stderr = recorder.communicate(timeout=60)
         assert recorder.returncode == 0, stderr
     finally:
         probe.close()
@@ -80,6 +80,11 @@ def test_locokit_record_records_every_process_on_the_bus(tmp_path):
     # the sim's frames (200 Hz) and the daemon's status (50 Hz) and commands, over about 3 s
     assert counts["sensors"] > 400 and counts["status"] > 100 and counts["joint_command"] > 100, counts
     assert counts["foxglove/joint_states"] == counts["sensors"]
+    # the printed list names every channel in the file, and its counts add up to the printed total
+    total, *listed = stdout.splitlines()
+    printed = {line.split()[0]: int(line.split()[1]) for line in listed}
+    assert printed == {t.topic: t.count for t in read_run(out).topics}, stdout
+    assert f": {sum(printed.values())} messages" in total, stdout
 
 
 def test_locokit_record_on_a_full_disk_ends_in_one_line_naming_the_file(tmp_path, monkeypatch):
