@@ -6,7 +6,7 @@ import dataclasses
 import socket
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -19,8 +19,8 @@ from bus.records import build
 from bus.topics import TOPICS, key
 from bus.zenoh_transport import ZenohConfig, ZenohTransport, zenoh_config
 from tests.samples import sample_message
+from tests.waiting import wait_for
 
-DEADLINE_S = 5.0
 JOINTS = ("FL_hip_joint", "FL_thigh_joint")
 FEET = ("FL", "FR", "RL", "RR")
 
@@ -29,14 +29,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_for(condition: Callable[[], bool], what: str, timeout_s: float = DEADLINE_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.002)
 
 
 def wait_routed(tx: ZenohTransport, rx: ZenohTransport) -> None:

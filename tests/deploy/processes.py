@@ -10,12 +10,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 from bus import topics
 from bus.zenoh_transport import ZenohTransport
 from deploy.config import load_run_config
+from tests.waiting import wait_for  # noqa: F401  (the process tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -84,14 +84,6 @@ def stop(*procs: subprocess.Popen) -> list[str]:
             p.kill()
             errs.append(p.communicate()[1] or "")
     return errs
-
-
-def wait_for(condition: Callable[[], bool], timeout_s: float, what: str) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.005)
 
 
 class Probe:

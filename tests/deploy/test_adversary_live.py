@@ -31,12 +31,12 @@ def test_the_learned_adversary_over_the_bus_fells_the_robot_or_trips_the_watchdo
     try:
         status, events = probe.watch("status", Status), probe.watch("events", Event)
         frames = probe.watch("attack", AttackFrame)
-        wait_for(lambda: bool(status) and status[-1][1].mode == "walk" and status[-1][1].tick > 150, 60,
-                 "the daemon walking the robot")
-        wait_for(lambda: bool(frames), 20, "the attacker's frames")   # ignored by the daemon until armed
+        wait_for(lambda: bool(status) and status[-1][1].mode == "walk" and status[-1][1].tick > 150,
+                 "the daemon walking the robot", 60)
+        wait_for(lambda: bool(frames), "the attacker's frames", 20)   # ignored by the daemon until armed
         np.testing.assert_allclose(status[-1][1].twist, [0.3, 0.0, 0.0])   # the command the adversary observes
         probe.publish("operator", OperatorRequest(t=0.0, tick=0, action="arm_attack", source="test"))
-        wait_for(lambda: status[-1][1].attack_armed, 5, "the attack armed")
+        wait_for(lambda: status[-1][1].attack_armed, "the attack armed", 5)
 
         def ended() -> Event | None:
             for _, e in events:
@@ -45,7 +45,7 @@ def test_the_learned_adversary_over_the_bus_fells_the_robot_or_trips_the_watchdo
             return None
 
         try:
-            wait_for(lambda: ended() is not None, 75, "a fall" if watchdog == "off" else "a watchdog trip")
+            wait_for(lambda: ended() is not None, "a fall" if watchdog == "off" else "a watchdog trip", 75)
         except AssertionError as exc:   # say what the attacker did: a miss and a broken path look alike
             attacker.terminate()
             out, err = attacker.communicate(timeout=20)

@@ -109,7 +109,7 @@ def test_a_reading_whose_quaternion_stopped_coming_is_dropped_as_stale_not_sent_
         try:
             time.sleep(0.1)                        # the driver's port is open before the device speaks
             pty.write(encode_filter_quaternion(np.array([1.0, 0.0, 0.0, 0.0])) + accel_gyro)
-            wait_for(lambda: imu.stats().received == 1, 5.0, "the sample with a quaternion")
+            wait_for(lambda: imu.stats().received == 1, "the sample with a quaternion", 5.0)
             time.sleep(0.06)                       # past stale_timeout_s (0.05) since the quaternion
             _stream(pty, accel_gyro, 5)
         finally:
@@ -123,7 +123,7 @@ def test_a_run_that_loses_the_device_for_most_of_it_fails():
         driver, result = run_in_thread(ImuConfig(source="bus", port=pty.path, rate_hz=500.0), bus, duration_s=1.0)
         try:
             with EmulatedMipImu(pty.write, still(), rate_hz=500).start():
-                wait_for(lambda: imu.stats().received >= 5, 5.0, "5 samples on the bus")
+                wait_for(lambda: imu.stats().received >= 5, "5 samples on the bus", 5.0)
         finally:                                   # the device stops: the rest of the second is silent
             driver.join(timeout=5.0)
         assert result["published"] >= 5 and result["silent_s"] > 0.5 * result["duration_s"]

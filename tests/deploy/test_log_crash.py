@@ -29,7 +29,7 @@ def test_a_killed_run_loses_at_most_the_last_second(tmp_path, what):
     probe = Probe(cfg)
     try:
         status = probe.watch("status", Status)
-        wait_for(lambda: status and status[-1][1].t > 3.0, 60, "3 s of the run")
+        wait_for(lambda: status and status[-1][1].t > 3.0, "3 s of the run", 60)
         if what == "daemon":
             os.kill(daemon.pid, signal.SIGKILL)
         else:
@@ -48,7 +48,7 @@ def test_a_killed_run_loses_at_most_the_last_second(tmp_path, what):
             except Exception:
                 return False
 
-        wait_for(complete, 10, "the writer to finish the file")
+        wait_for(complete, "the writer to finish the file", 10)
         readable = log
     else:
         time.sleep(0.5)
@@ -68,7 +68,7 @@ def test_locokit_record_records_every_process_on_the_bus(tmp_path):
     out = tmp_path / "bus.mcap"
     try:
         status = probe.watch("status", Status)
-        wait_for(lambda: len(status) > 50, 60, "the daemon running")
+        wait_for(lambda: len(status) > 50, "the daemon running", 60)
         recorder = locokit("record", "--config", str(cfg), "--out", str(out), "--duration", "3")
         stdout, stderr = recorder.communicate(timeout=60)
         assert recorder.returncode == 0, stderr

@@ -68,7 +68,7 @@ def test_sim_process_takes_every_command_in_order_so_a_refused_one_never_hides_a
         frames = []
         inbox = bus.subscribe(topics.key(cfg.robot_id, "sensors"), SensorFrame, "latest")
         inbox.listener = frames.append
-        wait_for(lambda: frames, 30, "the sim's sensor frames")
+        wait_for(lambda: frames, "the sim's sensor frames", 30)
         names, n = cfg.robot.joint_names, len(cfg.robot.joint_names)
         q = np.array([cfg.robot.default_joint_angles[j] for j in names])
 

@@ -29,16 +29,16 @@ def test_bridge_killed_the_daemon_trips_on_stale_sensors_within_three_ticks(tmp_
     probe = Probe(cfg)
     try:
         status, events = probe.watch("status", Status), probe.watch("events", Event)
-        wait_for(lambda: standing(status), 30, "the daemon standing the robot")
+        wait_for(lambda: standing(status), "the daemon standing the robot", 30)
         last_tick = status[-1][1].tick
         killed = time.monotonic()
         sim.kill()
-        wait_for(lambda: trips(events), 5, "a trip")
+        wait_for(lambda: trips(events), "a trip", 5)
         (arrived, trip), = trips(events)
         assert trip.rule == "stale_sensors", trip
         # The newest status may be one tick behind the kill, hence 3 + 1.
         assert trip.tick - last_tick <= 4 and arrived - killed <= 3 * PERIOD + 0.02, (trip, last_tick)
-        wait_for(lambda: status[-1][1].mode == "damp", 1, "damp")
+        wait_for(lambda: status[-1][1].mode == "damp", "damp", 1)
     finally:
         probe.close()
         stop(daemon, sim)
@@ -52,11 +52,11 @@ def test_daemon_killed_the_sim_damps_on_its_own_within_its_timeout(tmp_path):
     try:
         status, frames = probe.watch("status", Status), probe.watch("sensors", SensorFrame)
         commands = probe.watch("joint_command", JointCommand)
-        wait_for(lambda: standing(status), 30, "the daemon standing the robot")
+        wait_for(lambda: standing(status), "the daemon standing the robot", 30)
         assert np.all(commands[-1][1].kp > 0)
         killed = time.monotonic()
         daemon.kill()
-        wait_for(lambda: frames[-1][1].bridge_fault != "", 2, "the sim's own damping")
+        wait_for(lambda: frames[-1][1].bridge_fault != "", "the sim's own damping", 2)
         first = next(t for t, f in frames if f.bridge_fault)
         timeout = probe.cfg.robot.sim.command_timeout_s
         assert first - killed <= timeout + 0.02, first - killed
@@ -76,19 +76,19 @@ def test_console_killed_or_frozen_damps_within_the_heartbeat_timeout_plus_one_ti
     try:
         status, events = probe.watch("status", Status), probe.watch("events", Event)
         commands = probe.watch("joint_command", JointCommand)
-        wait_for(lambda: standing(status) and status[-1][1].operator == "test-console", 30,
-                 "the console in charge of a standing robot")
+        wait_for(lambda: standing(status) and status[-1][1].operator == "test-console",
+                 "the console in charge of a standing robot", 30)
         assert np.all(commands[-1][1].kp > 0)
         signalled = time.monotonic()
         operator.send_signal(how)
-        wait_for(lambda: trips(events), 2, "a trip")
+        wait_for(lambda: trips(events), "a trip", 2)
         (_, trip), = trips(events)
         assert trip.rule == "heartbeat" and "test-console" in trip.detail, trip
         # The trip event is published before that tick's command is written, so the damped
         # command can reach the probe a moment after the event.
         def damped_at():
             return next((t for t, c in list(commands) if t > signalled and np.all(c.kp == 0)), None)
-        wait_for(lambda: damped_at() is not None, 1, "a damped joint command")
+        wait_for(lambda: damped_at() is not None, "a damped joint command", 1)
         damped = damped_at()
         timeout = probe.cfg.robot.watchdog.heartbeat_timeout_s
         # The last heartbeat left before the signal; the bus adds about a millisecond each way.

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -13,17 +12,9 @@ import serial
 from bus.errors import BridgeError
 from hw_bridge.imu_emulated import EmulatedMipImu, PtyPair, main, rocking, still
 from hw_bridge.imu_mip import MipFrames, SerialImu, encode_filter_quaternion, encode_imu_packet
+from tests.waiting import wait_for
 
-DEADLINE_S = 5.0
 FLOAT32 = 1e-6   # MIP sends float32
-
-
-def wait_for(condition: Callable[[], bool], what: str, timeout_s: float = DEADLINE_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        time.sleep(0.002)
 
 
 def assert_reading_matches(reading, want) -> None:
