@@ -64,7 +64,7 @@ def _trial(cfg: RunConfig, spec: str, options: dict[str, str], seed: int, comman
         stack.attack_start_s = armed_at
         left = s.episode_s
         while left > 1e-9 and not session.daemon.stats.fell:   # a fallen robot ends its episode
-            session.daemon.run(min(1.0, left))
+            session.advance(min(1.0, left))
             left -= 1.0
         stats = session.daemon.stats
         fall_t = stats.fall_time_s if stats.fell else None

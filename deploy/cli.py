@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     except LocokitError as exc:
         print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:   # Ctrl-C or SIGTERM outside a daemon's loop (which damps and reports it itself)
+        print(f"locokit {name}: interrupted (Ctrl-C or SIGTERM)", file=sys.stderr)
+        return 128 + signal.SIGINT
     except BrokenPipeError:   # whoever read our output stopped (`locokit log info … | head`): as SIGPIPE would end us
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())   # so the exit's flush does not raise again
         return 128 + signal.SIGPIPE

@@ -92,7 +92,7 @@ def accuracy_run(cfg: RunConfig, duration_s: float = 60.0, segment_s: float = 5.
         left = duration_s
         for command in schedule:
             s.twist(command)
-            s.daemon.run(min(segment_s, left))
+            s.advance(min(segment_s, left))
             left -= segment_s
             estimates += state.take()
             truths += s.truth.take()

@@ -21,7 +21,6 @@ import itertools
 import math
 import multiprocessing
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -83,15 +82,22 @@ class DaemonSession:
             t=self.now(), tick=self.daemon.tick_count, body=body, force=np.asarray(force, dtype=np.float64),
             torque=np.zeros(3)))
 
+    def advance(self, duration_s: float) -> None:
+        """Run the daemon for `duration_s`. Ctrl-C or SIGTERM damps the robot (the daemon's own handling) and then
+        ends the session's whole evaluation here: a trial cut short must not be counted, nor the next one begun."""
+        self.daemon.run(duration_s)
+        if self.daemon.stats.interrupted:
+            raise KeyboardInterrupt
+
     def run(self, duration_s: float, *, keep: bool) -> np.ndarray:
         """Run the daemon; returns the (ticks, 3) truth velocities of this stretch if `keep`."""
         if self.truth is None:
             if keep:
                 raise ValueError("DaemonSession(watch_truth=False) keeps no velocities")
-            self.daemon.run(duration_s)
+            self.advance(duration_s)
             return np.zeros((0, 3))
         self.truth.take()
-        self.daemon.run(duration_s)
+        self.advance(duration_s)
         samples = self.truth.take()
         if not keep:
             return np.zeros((0, 3))
@@ -201,9 +207,10 @@ class EvalSettings:
 def _map(jobs: int, fn: Any, tasks: list[tuple]) -> list[Any]:
     if jobs <= 1:
         return [fn(*t) for t in tasks]
-    # spawn: a fresh interpreter per worker, nothing of this process's torch or MuJoCo threads inherited
-    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-        return list(pool.map(fn, *zip(*tasks, strict=True), chunksize=max(1, len(tasks) // (8 * jobs))))
+    # spawn: a fresh interpreter per worker, nothing of this process's torch or MuJoCo threads inherited. Leaving the
+    # pool terminates its workers, so an interrupt (or a trial's error) does not wait for the trials still queued.
+    with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+        return pool.starmap(fn, tasks, chunksize=max(1, len(tasks) // (8 * jobs)))
 
 
 def evaluate_walk(cfg: RunConfig, s: EvalSettings) -> dict[str, Any]:

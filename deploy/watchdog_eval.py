@@ -67,14 +67,14 @@ def _trial(cfg: RunConfig, seed: int, commands: Sequence[Sequence[float]], segme
                 s.twist(commands[i])
             if forces is not None and i < len(forces):
                 s.push(forces[i])
-            s.daemon.run(segment_s)
+            s.advance(segment_s)
             contact = contact or next((m.t for m in s.truth.take() if m.base_contact), None)
             if s.daemon.stats.fell:
                 break
         fell = s.daemon.stats.fell
         if fell:
             s.push(np.zeros(3))
-            s.daemon.run(after_fall_s)
+            s.advance(after_fall_s)
             contact = contact or next((m.t for m in s.truth.take() if m.base_contact), None)
         down = min(t for t in (s.daemon.stats.fall_time_s, contact) if t is not None) if fell else None
         shadow = s.daemon.shadow_trip

@@ -13,6 +13,7 @@ and by ``ctrlrange``.
 """
 
 import importlib.metadata
+import math
 import pathlib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -72,13 +73,15 @@ class ModelSpec:
             "foot_links": (len(self.foot_links) == 4, "4 link names"),
             "collision_links": (len(self.collision_links) > 0, "at least one substring"),
             "base_contact_links": (len(self.base_contact_links) > 0, "at least one link name"),
-            "spawn_height_m": (self.spawn_height_m > 0, "> 0 m"),
-            "physics_dt_s": (self.physics_dt_s > 0, "> 0 s"),
+            # a spawn far above the floor falls for minutes before its first contact; one of 1e308 m overflowed the
+            # first step into a simulation that MuJoCo reset at every step
+            "spawn_height_m": (0 < self.spawn_height_m <= 10, "0 < h <= 10 m"),
+            "physics_dt_s": (0 < self.physics_dt_s <= 0.1, "0 < dt <= 0.1 s"),
             "solver_iterations": (self.solver_iterations >= 1, ">= 1"),
-            "floor_friction": (self.floor_friction > 0, "> 0"),
+            "floor_friction": (0 < self.floor_friction < math.inf, "a finite number > 0"),
             "friction_cone": (self.friction_cone in _CONES, f"one of {sorted(_CONES)}"),
-            "impratio": (self.impratio > 0, "> 0"),
-            "armature_kgm2": (self.armature_kgm2 >= 0, ">= 0 kg m^2"),
+            "impratio": (0 < self.impratio < math.inf, "a finite number > 0"),
+            "armature_kgm2": (0 <= self.armature_kgm2 < math.inf, "a finite number >= 0 kg m^2"),
         }
         for name, (ok, expected) in checks.items():   # a ValueError: records.build names the file and [model]
             if not ok:

@@ -29,13 +29,19 @@ def twist(text: str) -> tuple[float, float, float]:
 # Numeric flags are checked as they are parsed, so that a count or a time that cannot be meant is refused with
 # argparse's "argument --flag: ..." and exit status 2, before anything is loaded or run.
 
+# No time, rate, scale or limit a command takes comes near this (1e9 s is 32 years), and past it a finite number
+# overflows what is made of it: a count of ticks, the span of a random draw.
+LARGEST = 1e9
+
+
 def _number(text: str, kind: type, ok, expected: str):
     try:
         value = kind(text)
     except ValueError:
         value = None
-    if value is None or not math.isfinite(value) or not ok(value):
-        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
+    if value is None or not math.isfinite(value) or not ok(value) or (kind is float and value > LARGEST):
+        raise argparse.ArgumentTypeError(f"expected {expected}{f' and <= {LARGEST:g}' if kind is float else ''}, "
+                                         f"got {text!r}")
     return value
 
 

@@ -6,19 +6,17 @@ import argparse
 from typing import Any
 
 from bus.errors import ConfigError
-from deploy.commands import add_config_argument, count, output_file, positive_int, write_json
+from deploy.commands import LARGEST, add_config_argument, count, output_file, positive_float, positive_int, write_json
 from deploy.config import load_run_config
 from deploy.watchdog_eval import WatchdogEvalSettings, evaluate_watchdog
 
 
 def _scales(text: str) -> tuple[float, ...]:
     try:
-        scales = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        scales = ()
-    if not scales or any(v <= 0 for v in scales):
-        raise argparse.ArgumentTypeError(f"expected positive numbers like 1,2.5, got {text!r}")
-    return scales
+        return tuple(positive_float(v) for v in text.split(","))
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected finite numbers > 0 and <= {LARGEST:g} like 1,2.5, "
+                                         f"got {text!r}") from None
 
 
 def parser() -> argparse.ArgumentParser:

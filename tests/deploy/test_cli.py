@@ -80,6 +80,27 @@ def test_a_real_time_fall_is_printed_on_the_events_clock_with_the_sims_beside_it
     assert "fell: True at 0.68 s (base_contact)" in lockstep and "sim's clock" not in lockstep
 
 
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_an_interrupted_campaign_ends_at_once_and_reports_no_result(jobs, tmp_path):
+    # SIGTERM damped the trial's robot, which the campaign then counted as a fall, and it ran on to report
+    # "falls 1, fall rate 1.000", exit 0, until 2026-12-25
+    import signal
+    import time
+
+    from tests.deploy.processes import locokit
+
+    out = tmp_path / "campaign.json"
+    p = locokit("campaign", "--config", "configs/a1_sim.toml", "--attack", "st1", "--trials", "4", "--duration", "1000",
+                "--jobs", jobs, "--json", str(out))
+    time.sleep(8)   # start-up, and into the first trials: each would take minutes
+    assert p.poll() is None, p.communicate()
+    p.send_signal(signal.SIGTERM)
+    stdout, stderr = p.communicate(timeout=30)
+    assert p.returncode == 128 + signal.SIGINT, stderr
+    assert stderr.strip().splitlines()[-1] == "locokit campaign: interrupted (Ctrl-C or SIGTERM)", stderr
+    assert "fall rate" not in stdout and not out.exists()
+
+
 def test_help_explains_every_command(capsys):
     from deploy.cli import COMMANDS, main
 
@@ -122,6 +143,9 @@ def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
     ("campaign", "--json", "/no/such/dir/out.json"), ("run", "--summary-json", "/no/such/dir/s.json"),
     # a traceback after every trial had run until 2026-12-25
     ("campaign", "--card", "/no/such/dir/CARD.md"), ("campaign", "--card", "configs"),
+    # finite, but an OverflowError traceback where ticks or a random draw were made of it, until 2026-12-25
+    ("run", "--duration", "1e308"), ("campaign", "--settle-jitter", "1e308"), ("eval-estimator", "--segment", "1e10"),
+    ("compare", "--window-s", "1e308"), ("eval-watchdog", "--scales", "1e308"), ("eval-watchdog", "--scales", "1,nan"),
 ])
 def test_a_numeric_flag_out_of_range_or_an_output_without_a_folder_is_refused_at_parse(command, flag, value, capsys):
     from deploy.cli import main

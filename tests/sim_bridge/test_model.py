@@ -328,7 +328,10 @@ def test_links_that_cannot_play_their_part_are_rejected_by_name(change, in_messa
 @pytest.mark.parametrize(
     "change",
     [{"spawn_height_m": 0.0}, {"physics_dt_s": -0.001}, {"solver_iterations": 0}, {"floor_friction": 0.0},
-     {"foot_links": ("FL_foot",)}, {"friction_cone": "round"}, {"impratio": 0.0}],
+     {"foot_links": ("FL_foot",)}, {"friction_cone": "round"}, {"impratio": 0.0},
+     # a spawn of 1e308 m was taken and made a simulation that MuJoCo reset at every step, until 2026-12-25
+     {"spawn_height_m": 1e308}, {"spawn_height_m": 10.5}, {"physics_dt_s": math.inf}, {"floor_friction": math.inf},
+     {"impratio": math.inf}, {"armature_kgm2": math.inf}],
 )
 def test_spec_rejects_out_of_range_values_naming_the_field(change):
     (field,) = change
