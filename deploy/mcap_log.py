@@ -200,12 +200,14 @@ class McapRecorder:
     """The daemon's logger: taps a transport and feeds a writer process through a pipe."""
 
     def __init__(self, path: Path | str, *, transport, robot_id: str, now: Callable[[], float],
-                 metadata: dict[str, Any], base_frame: str = "base") -> None:
+                 metadata: dict[str, Any], base_frame: str = "base", flag: str = "--log") -> None:
+        """`flag`: the command's option that named `path`, for its errors."""
         self.path = Path(path)
         if not self.path.parent.is_dir():
-            raise ConfigError(f"--log {self.path}: no such directory {self.path.parent}")
+            raise ConfigError(f"{flag} {self.path}: no such directory {self.path.parent}")
         if self.path.is_dir():
-            raise ConfigError(f"--log {self.path}: a folder; expected the log file's name")
+            raise ConfigError(f"{flag} {self.path}: a folder; expected the log file's name")
+        self._flag = flag
         config = orjson.dumps({"path": str(self.path), "robot_id": robot_id, "base_frame": base_frame})
         self._proc = subprocess.Popen([sys.executable, "-m", "deploy.mcap_log", config.decode()],
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
@@ -233,7 +235,7 @@ class McapRecorder:
         # Wait until the writer has the file open: a run must not start while its log cannot be written,
         # and the first ticks must not wait on a writer still importing.
         if self._proc.stdout.readline().strip() != b"ready":  # type: ignore[union-attr]
-            raise ConfigError(f"--log {self.path}: the log writer did not start: {self._writer_error()}")
+            raise ConfigError(f"{self._flag} {self.path}: the log writer did not start: {self._writer_error()}")
         transport.tap(f"{topics.PREFIX}/{robot_id}", self._record)
 
     def _record(self, key: str, payload: bytes) -> None:

@@ -223,7 +223,7 @@ def replay(log: Path | str, out: Path | str, *, config: Path | str | None = None
         recorder = McapRecorder(out, transport=stack.transport, robot_id=cfg.robot_id, now=stack.clock.now,
                                 metadata=log_metadata(cfg, seed=seed, lockstep=True, mode=daemon.target_mode,
                                                       twist=tuple(float(v) for v in daemon.twist), replay_of=str(log)),
-                                base_frame=cfg.robot.model.base_link)
+                                base_frame=cfg.robot.model.base_link, flag="--out")
         stack.clock.on_advance(_injector(stack.transport, logged.inputs))
         # One tick more than the run's end: ticks run at 0, T, 2T, ... up to the last one logged.
         summary = daemon.run(logged.end_s + cfg.daemon.control_period_s)

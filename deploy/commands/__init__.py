@@ -8,6 +8,8 @@ import math
 from pathlib import Path
 from typing import Any
 
+from bus.errors import ConfigError
+
 
 def add_config_argument(parser: argparse.ArgumentParser) -> None:
     """The run config every command takes, named the same way everywhere."""
@@ -73,6 +75,14 @@ def output_file(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"no such directory {str(path.parent)!r} to write {text!r} in")
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a folder; expected a file name")
+    existed = path.exists()
+    try:   # a folder that refuses the file (permissions, a read-only or virtual file system) is found now too
+        with path.open("a"):
+            pass
+    except OSError as exc:
+        raise argparse.ArgumentTypeError(f"cannot write {text!r}: {exc.strerror or exc}") from None
+    if not existed:
+        path.unlink()
     return path
 
 
@@ -89,4 +99,8 @@ def _strict(value: Any) -> Any:
 def write_json(path: Path, value: Any, default: Any = None) -> None:
     """Write a command's results as strict JSON: a figure that is not a number (NaN, ±inf) is written as null,
     which every JSON reader accepts, where Python's default `NaN` is refused by most. `default` as json.dumps's."""
-    path.write_text(json.dumps(_strict(value), indent=2, allow_nan=False, default=default) + "\n")
+    text = json.dumps(_strict(value), indent=2, allow_nan=False, default=default) + "\n"
+    try:
+        path.write_text(text)
+    except OSError as exc:   # a disk that filled during the run: say so, and keep the results in the message
+        raise ConfigError(f"cannot write {path} ({exc.strerror or exc}); the results were:\n{text}") from None

@@ -31,7 +31,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--attack", metavar="SOURCE",
                    help="run an attack source inside the daemon (st1..st4, constant, sinusoid, replay, learned; "
                    "docs/attacks.md), armed at --attack-start; the robot's [attack] envelope bounds it")
-    p.add_argument("--attack-start", type=non_negative_float, default=0.0, metavar="T",
+    p.add_argument("--attack-start", type=non_negative_float, metavar="T",
                    help="seconds on the run's clock at which --attack is armed (default 0)")
     p.add_argument("--attack-set", action="append", default=[], metavar="KEY=VALUE",
                    help="an option of the attack source, e.g. --attack-set base_force=0,20,0 (repeatable)")
@@ -106,6 +106,11 @@ def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     if args.attack_set and not args.attack:   # options of no source: the run would go unattacked in silence
         raise ConfigError(f"--attack-set {args.attack_set[0]}: an option of the attack source; give --attack too")
+    if args.attack_start is not None and not args.attack:
+        raise ConfigError(f"--attack-start {args.attack_start:g}: when to arm the attack source; give --attack too")
+    args.attack_start = args.attack_start or 0.0
+    if args.log and args.summary_json and args.log.resolve() == args.summary_json.resolve():
+        raise ConfigError(f"--log and --summary-json are one file ({args.log}): the summary would overwrite the log")
     if args.attack and args.duration > 0 and args.attack_start >= args.duration:
         raise ConfigError(f"--attack-start {args.attack_start:g}: expected before the run ends (--duration "
                           f"{args.duration:g} s); the attack would never be armed")

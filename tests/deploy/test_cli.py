@@ -145,7 +145,10 @@ def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
     ("campaign", "--card", "/no/such/dir/CARD.md"), ("campaign", "--card", "configs"),
     # finite, but an OverflowError traceback where ticks or a random draw were made of it, until 2026-12-25
     ("run", "--duration", "1e308"), ("campaign", "--settle-jitter", "1e308"), ("eval-estimator", "--segment", "1e10"),
-    ("compare", "--window-s", "1e308"), ("eval-watchdog", "--scales", "1e308"), ("eval-watchdog", "--scales", "1,nan"),
+    ("attack", "--scale", "1e308"), ("compare", "--window-s", "1e308"), ("eval-watchdog", "--scales", "1e308"),
+    ("eval-watchdog", "--scales", "1,nan"),
+    # a folder that takes no file: the run's summary lost in a traceback after it had run, until 2026-12-25
+    ("run", "--summary-json", "/proc/summary.json"), ("sim", "--report-json", "/proc/report.json"),
 ])
 def test_a_numeric_flag_out_of_range_or_an_output_without_a_folder_is_refused_at_parse(command, flag, value, capsys):
     from deploy.cli import main
@@ -169,12 +172,15 @@ def test_a_campaign_scale_beyond_the_envelopes_bounds_is_refused_before_any_tria
     # each ran and did nothing, with exit 0, until 2026-12-25 (found by fuzzing)
     (["attack", "--config", "configs/a1_sim.toml", "--source", "st3", "--rate-hz", "1e9", "--duration", "1"],
      "--rate-hz 1e+09: expected at most 1000 frames/s"),
-    (["attack", "--config", "configs/a1_sim.toml", "--source", "st3", "--scale", "1e308", "--duration", "1"],
-     "--scale 1e+308: the robot's [attack] ranges x scale are not finite numbers"),
     (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack-set", "interval_s=1", "--duration", "1"],
      "--attack-set interval_s=1: an option of the attack source; give --attack too"),
     (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack", "st2", "--attack-start", "5",
       "--duration", "1"], "--attack-start 5: expected before the run ends"),
+    # taken in silence, and the one file written twice, the log lost, until 2026-12-25
+    (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack-start", "1", "--duration", "2"],
+     "--attack-start 1: when to arm the attack source; give --attack too"),
+    (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--log", "/tmp/same.mcap", "--summary-json",
+      "/tmp/same.mcap", "--duration", "1"], "--log and --summary-json are one file (/tmp/same.mcap)"),
     # named options that do not exist: st2's hold_s, and --log FILE for campaign (which has none)
     (["attack", "--config", "configs/a1_sim.toml", "--source", "st2", "--set", "interval_s=0.01", "--duration", "1"],
      "interval_s: expected at least one proposal period (0.02 s), got 0.01"),
@@ -218,6 +224,12 @@ def test_results_are_written_as_strict_json_a_nan_as_null(tmp_path):
     write_json(out, {"drift_pct": float("nan"), "rows": [{"x": float("inf")}, 1.5]})
     assert json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in JSON")) == \
         {"drift_pct": None, "rows": [{"x": None}, 1.5]}
+    # a file that cannot be written at the end (its folder gone, a full disk): one error line, the results kept in it
+    from bus.errors import ConfigError
+
+    (tmp_path / "gone").write_text("")
+    with pytest.raises(ConfigError, match=r"cannot write .*gone/r.json .*the results were:\n\{\n  \"falls\": 3"):
+        write_json(tmp_path / "gone" / "r.json", {"falls": 3})
 
 
 @pytest.mark.parametrize("extra", [["--suite", "walk"], ["--push-trial", "constant:0"]])
