@@ -57,6 +57,7 @@ class LoggedRun:
     end_s: float                               # log time of the run's last status or tick record
     skipped_sensor_frames: int = 0             # malformed sensors messages before the first well-formed one
     ignored_end_times: int = 0                 # status/tick messages past a MAX_GAP_S silence: not timing it
+    damage: tuple[str, ...] = ()               # what of the file could not be read: the replay is of the rest
 
 
 
@@ -148,7 +149,11 @@ def read_logged_run(path: Path) -> LoggedRun:
     # The daemon read its inputs in the order they arrived, which a merged or rewritten file need not keep.
     inputs.sort(key=lambda row: row[0])
     end_s, ignored = _run_end(end_times)
-    return LoggedRun(metadata, inputs, first_q, end_s, skipped, ignored)
+    end = scan.end
+    damage = [f"skipped a damaged {what}" for what in end.skipped]
+    if not end.complete:
+        damage.append(f"read up to its cut at byte {end.bytes_read} of {end.total_bytes} ({end.stop_reason})")
+    return LoggedRun(metadata, inputs, first_q, end_s, skipped, ignored, tuple(damage))
 
 
 def _logged(md: dict[str, Any], path: Path, name: str, ok: Callable[[Any], bool], expected: str,
@@ -234,7 +239,8 @@ def replay(log: Path | str, out: Path | str, *, config: Path | str | None = None
     summary.update(log=str(out), replay_of=str(log), inputs=len(logged.inputs), seed=seed, robot=cfg.robot.name,
                    lockstep=True, config=str(cfg.path), log_messages=recorder.messages if recorder else 0,
                    start_pose="logged" if start_pose else "default", final_mode=daemon.mode,
-                   skipped_sensor_frames=logged.skipped_sensor_frames, ignored_end_times=logged.ignored_end_times)
+                   skipped_sensor_frames=logged.skipped_sensor_frames, ignored_end_times=logged.ignored_end_times,
+                   log_damage=list(logged.damage))
     return summary
 
 

@@ -35,6 +35,8 @@ def main(argv: list[str]) -> int:
         if summary["skipped_sensor_frames"]:
             print(f"  skipped {summary['skipped_sensor_frames']} malformed sensors messages before the first "
                   "well-formed one (its joint angles are the start pose)")
+        for what in summary["log_damage"]:   # the run replayed is shorter or has gaps: say so before its figures
+            print(f"  the log is damaged: {what}; replayed what was read ({summary['sim_time_s']:.2f} s)")
         if summary["ignored_end_times"]:
             print(f"  ignored {summary['ignored_end_times']} status/tick messages whose log times lie over "
                   f"{MAX_GAP_S:g} s from the rest of the run: they do not set its length")

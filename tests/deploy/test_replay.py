@@ -71,3 +71,20 @@ def test_replay_refuses_another_policy_and_its_own_output(tmp_path):
                       logged.inputs, logged.first_q, logged.end_s)
     with pytest.raises(ConfigError, match="same policy"):
         r.replay_config(bad, log, None)
+
+
+def test_a_replay_of_a_cut_log_says_it_replays_only_what_was_read(tmp_path, capsys):
+    # it replayed the part before the cut as if it were the whole run, in silence, until 2026-12-25
+    from deploy.commands.replay import main
+
+    log = logged_session(tmp_path / "run.mcap")
+    whole = replay(log, tmp_path / "whole.mcap")
+    assert whole["log_damage"] == []
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(log.read_bytes()[: log.stat().st_size * 2 // 3])
+    assert main([str(cut), "--out", str(tmp_path / "twin.mcap")]) == 0
+    out = capsys.readouterr().out
+    part = read_logged_run(cut)
+    assert len(part.damage) == 1 and part.damage[0].startswith("read up to its cut at byte")
+    assert part.end_s < whole["sim_time_s"] - 1.0   # the cut took over a second of the run
+    assert f"  the log is damaged: {part.damage[0]}; replayed what was read" in out
