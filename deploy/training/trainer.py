@@ -21,6 +21,7 @@ import io
 import json
 import math
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -217,16 +218,29 @@ def train(cfg: TrainConfig, *, resume: Path | None = None, progress: bool = True
                        samples=samples, wall_time_s=wall, last=line)
 
 
+def _is_torchscript(path: Path) -> bool:
+    """A TorchScript archive holds its code; a `torch.save` checkpoint, also a zip, does not."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any(name.endswith("/constants.pkl") or "/code/" in name for name in archive.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
 def load_checkpoint(runner: OnPolicyRunner, checkpoint: Path, robot: str, **load_cfg: bool) -> dict[str, Any]:
     """rsl_rl's `runner.load` of a checkpoint into this config's networks, refused as a ConfigError: a file that is not
     a checkpoint (torch's errors for a truncated file, random bytes or a TorchScript export vary), one whose networks
     do not fit, one trained on another robot (checkpoints name it since 2026-12-25), or one with non-finite weights.
     Returns the checkpoint's infos. Its callers refuse a missing file first, each in its own words."""
+    if _is_torchscript(checkpoint):   # torch.load would warn, dispatch to torch.jit.load and fail without a word
+        raise ConfigError(f"{checkpoint}: a TorchScript export (a policy.pt), not a training checkpoint; expected a "
+                          "model_<iteration>.pt from the training run's directory")
     try:
         infos = runner.load(str(checkpoint), load_cfg=load_cfg or None)
     except Exception as exc:
+        why = str(exc).splitlines()[0][:160] if str(exc) else "no message"
         raise ConfigError(f"{checkpoint}: not a training checkpoint of this config's networks "
-                          f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})") from None
+                          f"({type(exc).__name__}: {why})") from None
     if not isinstance(infos, dict):
         raise ConfigError(f"{checkpoint}: not a locokit training checkpoint (its infos are {type(infos).__name__})")
     if infos.get("robot") not in (None, robot):

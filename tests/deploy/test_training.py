@@ -243,7 +243,12 @@ def test_a_file_that_is_not_a_checkpoint_is_refused_as_a_config_error(trained: P
                          else b"PK\x03\x04")
     else:
         path.write_bytes(content)
-    with pytest.raises(ConfigError, match="not a training checkpoint of this config's networks"):
+    # a TorchScript export is named as one: torch.load warned and failed with an empty NotImplementedError, until
+    # 2026-12-25
+    export = content is None and path.read_bytes() != b"PK\x03\x04"
+    why = "a TorchScript export .*, not a training checkpoint" if export else \
+        "not a training checkpoint of this config's networks"
+    with pytest.raises(ConfigError, match=why):
         load_actor(smoke_config(trained), path)
-    with pytest.raises(ConfigError, match="not a training checkpoint of this config's networks"):
+    with pytest.raises(ConfigError, match=why):
         train(smoke_config(tmp_path / "run", iterations=20), resume=path, progress=False)
