@@ -201,7 +201,8 @@ def load_adversary_contract(path: Path | str) -> AdversaryContract:
     index = _outputs(adv.outputs, where)
     file = path.parent / adv.file
     if not file.is_file():
-        raise ContractError(f"{where} [adversary] file: expected a TorchScript file at {file}, not found")
+        found = "a folder" if file.is_dir() else "not found"
+        raise ContractError(f"{where} [adversary] file: expected a TorchScript file at {file}, {found}")
     obs = _section(doc, "observation", where)
     head = _observation_head(obs, where)
     terms = _terms(obs, adv, where)

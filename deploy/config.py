@@ -313,5 +313,6 @@ def load_run_config(path: Path | str, *, policy: str | None = None, estimator: s
                     daemon=run.daemon, bridge=run.bridge, bus=run.bus, can=run.can)
     if cfg.policy_path is not None and not cfg.policy_path.is_file():
         where = "--policy" if policy is not None else f"{path} [daemon] policy"
-        raise ConfigError(f"{where}: no such contract file {cfg.policy_path}")
+        found = "is a folder; expected its policy.toml" if cfg.policy_path.is_dir() else "is no such contract file"
+        raise ConfigError(f"{where}: {cfg.policy_path} {found}")
     return cfg

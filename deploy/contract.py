@@ -246,7 +246,8 @@ def load_contract(path: Path, robot_joint_names: Sequence[str], control_period_s
     if fmt is None:
         raise ContractError(f"{where} [policy] file: expected a suffix in {list(SUFFIX_FORMATS)}, got {pol.file!r}")
     if not policy_file.is_file():
-        raise ContractError(f"{where} [policy] file: expected a policy file at {policy_file}, not found")
+        found = "a folder" if policy_file.is_dir() else "not found"
+        raise ContractError(f"{where} [policy] file: expected a policy file at {policy_file}, {found}")
     obs = _section(doc, "observation", where)
     # `terms` mixes scalar-or-list scales, so it is checked by `_terms`, the rest by `build`.
     rest = {k: v for k, v in obs.items() if k != "terms"}

@@ -204,7 +204,8 @@ class McapRecorder:
         """`flag`: the command's option that named `path`, for its errors."""
         self.path = Path(path)
         if not self.path.parent.is_dir():
-            raise ConfigError(f"{flag} {self.path}: no such directory {self.path.parent}")
+            found = "is a file, not a folder" if self.path.parent.exists() else "is no such directory"
+            raise ConfigError(f"{flag} {self.path}: {self.path.parent} {found}")
         if self.path.is_dir():
             raise ConfigError(f"{flag} {self.path}: a folder; expected the log file's name")
         self._flag = flag

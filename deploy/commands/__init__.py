@@ -72,7 +72,8 @@ def output_file(text: str) -> Path:
     refused at once rather than losing its results when it ends."""
     path = Path(text)
     if not path.parent.is_dir():
-        raise argparse.ArgumentTypeError(f"no such directory {str(path.parent)!r} to write {text!r} in")
+        found = "is a file, not a folder" if path.parent.exists() else "is no such directory"
+        raise argparse.ArgumentTypeError(f"{str(path.parent)!r} {found} to write {text!r} in")
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a folder; expected a file name")
     existed = path.exists()

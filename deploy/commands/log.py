@@ -27,6 +27,9 @@ def parser() -> argparse.ArgumentParser:
 
 def format_info(s: dict) -> str:
     state = "complete" if s["complete"] else f"CUT: {s['stop_reason']}"
+    if s["skipped"]:   # whole to its end, but not all of it read: "complete" alone would say nothing was lost
+        n = len(s["skipped"])
+        state += f", DAMAGED: {n} record{'s' if n > 1 else ''} skipped (below)"
     md = s["metadata"]
     lines = [f"{s['path']}: {s['bytes']} bytes, {state}",
              f"  robot {md['robot'] or '?'} (id {s['robot_id']}), config {md['config'] or '?'}, seed {md['seed']}, "

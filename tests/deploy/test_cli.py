@@ -125,7 +125,7 @@ def test_bad_config_is_refused_with_exit_2_and_a_message(tmp_path):
     r = _locokit("run", "--config", str(stand_only), "--lockstep", "--mode", "walk")
     assert r.returncode == 2 and "walk needs a policy" in r.stderr
     r = _locokit("run", "--config", "configs/a1_sim.toml", "--lockstep", "--policy", str(tmp_path / "none.toml"))
-    assert r.returncode == 2 and "--policy: no such contract file" in r.stderr
+    assert r.returncode == 2 and "none.toml is no such contract file" in r.stderr
 
 
 # A count or a time no run can mean, and a result file with nowhere to go, are refused as the flags are parsed

@@ -195,6 +195,9 @@ def test_missing_policy_file_is_refused(tmp_path: Path) -> None:
     (tmp_path / "policy.pt").unlink()
     with pytest.raises(ContractError, match=r"\[policy\] file: expected a policy file at .*policy.pt, not found"):
         load_contract(path, A1, 0.02)
+    (tmp_path / "policy.pt").mkdir()   # a folder where the file should be: "not found" too, until 2026-12-25
+    with pytest.raises(ContractError, match=r"\[policy\] file: expected a policy file at .*policy.pt, a folder"):
+        load_contract(path, A1, 0.02)
 
 
 def test_unknown_policy_suffix_without_format_is_refused(tmp_path: Path) -> None:

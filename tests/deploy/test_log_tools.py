@@ -155,7 +155,9 @@ def test_a_damaged_chunk_is_skipped_and_named_and_the_rest_reads(log, tmp_path, 
     assert info["complete"] and len(info["skipped"]) == 1 and "chunk record at byte" in info["skipped"][0]
     assert 0 < info["messages"] < whole["messages"]
     assert cli.main(["log", "info", str(tmp_path / "flipped.mcap")]) == 0
-    assert "skipped a damaged chunk record at byte" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "skipped a damaged chunk record at byte" in out
+    assert out.splitlines()[0].endswith(", complete, DAMAGED: 1 record skipped (below)")   # "complete" alone before
     result = recover_log(tmp_path / "flipped.mcap", tmp_path / "r.mcap")
     assert result["skipped"] == info["skipped"] and result["messages"] == info["messages"]
 

@@ -32,8 +32,10 @@ def test_a_log_path_that_cannot_be_a_file_is_refused_in_one_line_before_the_run(
     from deploy.cli import main
 
     # until 2026-12-25 a folder gave the log writer's whole traceback inside the ConfigError
+    (tmp_path / "file").write_text("")
     for log, message in ((tmp_path, "a folder; expected the log file's name"),
-                         (tmp_path / "no" / "x.mcap", "no such directory")):
+                         (tmp_path / "no" / "x.mcap", f"{tmp_path / 'no'} is no such directory"),
+                         (tmp_path / "file" / "x.mcap", f"{tmp_path / 'file'} is a file, not a folder")):
         assert main(["run", "--config", "configs/a1_sim.toml", "--lockstep", "--duration", "1",
                      "--log", str(log)]) == 2
         err = capsys.readouterr().err
