@@ -56,9 +56,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     signal.signal(signal.SIGTERM, _terminate_as_interrupt)
-    module = importlib.import_module(COMMANDS[name][0])
     try:
-        return module.main(rest)
+        return importlib.import_module(COMMANDS[name][0]).main(rest)
     except LocokitError as exc:
         print(f"{type(exc).__name__}: {exc}", file=sys.stderr)
         return 2
