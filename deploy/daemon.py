@@ -245,9 +245,9 @@ class Daemon:
                     at_tick(max(0.0, started - deadline))
                 c0 = time.perf_counter_ns()
                 self.tick(started)
-            except KeyboardInterrupt:  # Ctrl-C: leave the robot damped, not holding its last command
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM: leave the robot damped, not holding its last command
                 self._sensed = None
-                self._request("damp", "interrupted (SIGINT)")
+                self._request("damp", "interrupted (Ctrl-C or SIGTERM)")
                 self._publish(clock.now(), None, None, self._safe_damping(clock.now()))
                 self._monitor.flush()
                 self.stats.interrupted = True

@@ -64,7 +64,8 @@ def format_summary(s: dict) -> str:
     lines = [
         f"locokit run: {s['robot']} {'lockstep' if s['lockstep'] else 'real time'}, {s['ticks']} ticks, "
         f"{s['sim_time_s']:.2f} s on its clock in {s['wall_time_s']:.2f} s wall ({s['real_time_factor'] or 0:.1f}x)",
-        f"  final mode {s['final_mode']}; fell: {s['fell']}" + (_fall_time(s) if s["fell"] else ""),
+        f"  final mode {s['final_mode']}; fell: {s['fell']}" + (_fall_time(s) if s["fell"] else "")
+        + ("; INTERRUPTED (Ctrl-C or SIGTERM) before --duration ended" if s["interrupted"] else ""),
     ]
     if h["min"] is not None:
         line = f"  base height min {h['min']:.3f} max {h['max']:.3f} m"

@@ -62,8 +62,9 @@ def test_a_real_time_fall_is_printed_on_the_events_clock_with_the_sims_beside_it
     from deploy.commands.run import format_summary
     from deploy.run_stats import RunStats
 
-    def summary(daemon_t: float, sim_t: float) -> tuple[dict, str]:
+    def summary(daemon_t: float, sim_t: float, interrupted: bool = False) -> tuple[dict, str]:
         stats = RunStats(0.02)
+        stats.interrupted = interrupted
         zero = np.zeros(3)
         truth = GroundTruth(t=sim_t, tick=0, base_pos=np.array([0.0, 0.0, 0.1]), base_quat=np.array([1.0, 0, 0, 0]),
                             base_lin_vel_world=zero, base_lin_vel_body=zero, base_ang_vel_body=zero,
@@ -78,6 +79,9 @@ def test_a_real_time_fall_is_printed_on_the_events_clock_with_the_sims_beside_it
     assert "fell: True at 0.96 s (base_contact; 0.68 s on the sim's clock)" in text
     _, lockstep = summary(0.68, 0.6800000000000005)   # one clock: one time
     assert "fell: True at 0.68 s (base_contact)" in lockstep and "sim's clock" not in lockstep
+    # a run cut short says so where its figures begin (only an event's detail did, until 2026-12-25)
+    assert "INTERRUPTED" not in text and "; INTERRUPTED (Ctrl-C or SIGTERM) before --duration ended" in \
+        summary(0.68, 0.68, interrupted=True)[1]
 
 
 @pytest.mark.parametrize("jobs", ["1", "2"])

@@ -229,7 +229,9 @@ def test_ctrl_c_in_the_daemon_damps_and_close_exits_motor_mode(run):
     run.daemon.stack.clock.on_advance(interrupt)
     summary = run.daemon.run(1.0)
     assert summary["ticks"] <= 6
-    assert any(e.kind == "mode" and e.rule == "damp" and "SIGINT" in e.detail for e in run.events)
+    assert summary["interrupted"]
+    assert any(e.kind == "mode" and e.rule == "damp" and "interrupted (Ctrl-C or SIGTERM)" in e.detail
+               for e in run.events)
     assert eventually(run.damped_on_the_motors)
     run.rig.bridge.close()
     assert eventually(lambda: not any(fw.motor_mode for fw in run.rig.emulator.firmware.values()))
