@@ -33,7 +33,7 @@ from time import perf_counter
 from typing import Any, BinaryIO
 
 import orjson
-from mcap.writer import CompressionType, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 
 from bus import codec, topics
 from bus.errors import ConfigError
@@ -84,6 +84,24 @@ def _stamp(t: float) -> dict[str, int]:
     return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
 
 
+def check_log_path(path: Path | str, flag: str) -> Path:
+    """`path` if a new log may be written there: its folder exists, and it is not a folder or a file that is not
+    an MCAP log (a config given as the log would be overwritten in silence). An older log is replaced."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        found = "is a file, not a folder" if path.parent.exists() else "is no such directory"
+        raise ConfigError(f"{flag} {path}: {path.parent} {found}")
+    if path.is_dir():
+        raise ConfigError(f"{flag} {path}: a folder; expected the log file's name")
+    if path.is_file() and path.stat().st_size:
+        with path.open("rb") as fh:
+            head = fh.read(len(MCAP0_MAGIC))
+        if head != MCAP0_MAGIC:
+            raise ConfigError(f"{flag} {path}: an existing file that is not an MCAP log; it would be overwritten. "
+                              "Expected a new file's name or an older log's")
+    return path
+
+
 class McapFile:
     """One MCAP log being written; `add(key, log_time_ns, payload)` per bus message. Not thread-safe."""
 
@@ -92,12 +110,12 @@ class McapFile:
         self.path = Path(path)
         try:
             self._fh = self.path.open("wb")
-        except OSError as exc:
-            raise ConfigError(f"log {self.path}: cannot write the file ({exc.strerror})") from None
-        self._writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="locokit")
-        self._writer.add_metadata("locokit", {k: orjson.dumps(v).decode() for k, v in metadata.items()})
-        self._writer.flush()  # the header and metadata are on disk before the first message
+            self._writer = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+            self._writer.start(profile="", library="locokit")
+            self._writer.add_metadata("locokit", {k: orjson.dumps(v).decode() for k, v in metadata.items()})
+            self._writer.flush()  # the header and metadata are on disk before the first message
+        except OSError as exc:   # a full disk (/dev/full) fails at the first flush, not at the open
+            raise ConfigError(f"log {self.path}: cannot write the file ({exc.strerror or exc})") from None
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
         self._base_frame = base_frame
@@ -202,12 +220,7 @@ class McapRecorder:
     def __init__(self, path: Path | str, *, transport, robot_id: str, now: Callable[[], float],
                  metadata: dict[str, Any], base_frame: str = "base", flag: str = "--log") -> None:
         """`flag`: the command's option that named `path`, for its errors."""
-        self.path = Path(path)
-        if not self.path.parent.is_dir():
-            found = "is a file, not a folder" if self.path.parent.exists() else "is no such directory"
-            raise ConfigError(f"{flag} {self.path}: {self.path.parent} {found}")
-        if self.path.is_dir():
-            raise ConfigError(f"{flag} {self.path}: a folder; expected the log file's name")
+        self.path = check_log_path(path, flag)
         self._flag = flag
         config = orjson.dumps({"path": str(self.path), "robot_id": robot_id, "base_frame": base_frame})
         self._proc = subprocess.Popen([sys.executable, "-m", "deploy.mcap_log", config.decode()],

@@ -16,7 +16,7 @@ from typing import Any
 from bus import topics
 from bus.errors import ConfigError
 from deploy.config import RunConfig
-from deploy.mcap_log import McapFile
+from deploy.mcap_log import McapFile, check_log_path
 from deploy.runner import log_metadata
 
 
@@ -26,6 +26,7 @@ def record_bus(cfg: RunConfig, out: Path | str, *, duration_s: float | None = No
     from bus.zenoh_transport import ZenohTransport
 
     stop = stop or threading.Event()
+    check_log_path(out, "--out")   # `--out` its own config overwrote the config in silence, until 2026-12-25
     meta = log_metadata(cfg, seed=-1, lockstep=False, mode="", twist=(0.0, 0.0, 0.0), recorder=True)
     file = McapFile(out, robot_id=cfg.robot_id, metadata=meta, base_frame=cfg.robot.model.base_link)
     lock = threading.Lock()

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import pytest
 from mcap.reader import make_reader
 
 from bus.codec import encode
+from bus.errors import ConfigError
 from bus.inproc import InProcessTransport
 from bus.messages import SensorFrame
 from bus.topics import key
-from deploy.mcap_log import McapRecorder
+from deploy.mcap_log import McapFile, McapRecorder
 from tests.samples import sample_message
 
 
@@ -33,13 +35,22 @@ def test_a_log_path_that_cannot_be_a_file_is_refused_in_one_line_before_the_run(
 
     # until 2026-12-25 a folder gave the log writer's whole traceback inside the ConfigError
     (tmp_path / "file").write_text("")
+    (tmp_path / "notes.toml").write_text("robot = 'a1'\n")   # overwritten in silence until 2026-12-25
     for log, message in ((tmp_path, "a folder; expected the log file's name"),
+                         (tmp_path / "notes.toml", "an existing file that is not an MCAP log; it would be overwritten"),
                          (tmp_path / "no" / "x.mcap", f"{tmp_path / 'no'} is no such directory"),
                          (tmp_path / "file" / "x.mcap", f"{tmp_path / 'file'} is a file, not a folder")):
         assert main(["run", "--config", "configs/a1_sim.toml", "--lockstep", "--duration", "1",
                      "--log", str(log)]) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"ConfigError: --log {log}: {message}") and "Traceback" not in err
+    assert (tmp_path / "notes.toml").read_text() == "robot = 'a1'\n"
+
+
+def test_a_log_on_a_full_disk_is_refused_in_one_line():
+    # an OSError traceback from the first flush (`locokit record --out /dev/full`) until 2026-12-25
+    with pytest.raises(ConfigError, match="log /dev/full: cannot write the file"):
+        McapFile("/dev/full", robot_id="a1", metadata={"robot": "a1"})
 
 
 # Found by fuzzing the recorder (2026-12-25).
