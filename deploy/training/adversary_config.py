@@ -24,7 +24,15 @@ from bus.errors import ConfigError, ContractError
 from bus.records import build, load_toml, to_builtin
 from deploy.config import RobotConfig, load_robot_config
 from deploy.contract import COMMAND_KEYS, PolicyContract, load_contract
-from deploy.training.config import ActorSection, AlgorithmSection, CriticSection, RunnerSection
+from deploy.training.config import (
+    ActorSection,
+    AlgorithmSection,
+    CriticSection,
+    RunnerSection,
+    check_envelope_scale,
+    check_output_dirs,
+    check_run_file,
+)
 from sim_bridge.batch_env import TaskConfig
 
 # The legged_gym layout the batch environment builds: a policy is attacked there only if its contract has it.
@@ -85,8 +93,7 @@ class _AdversaryFile:
     num_threads: int = 2
 
     def __post_init__(self) -> None:
-        if self.num_threads < 1:
-            raise ValueError(f"num_threads: expected >= 1, got {self.num_threads}")
+        check_run_file(self.seed, self.num_threads)
 
 
 @dataclass(frozen=True, slots=True)
@@ -199,6 +206,7 @@ def load_adversary_config(path: Path | str, **overrides: Any) -> AdversaryTrainC
     f = build(_AdversaryFile, raw, str(path))
     robot_file = (path.parent / f.robot).resolve()
     robot = load_robot_config(robot_file)
+    check_envelope_scale(robot, f.adversary.envelope_scale, f"{path} [adversary]")
     policy_path = (path.parent / f.policy).resolve()
     contract = load_contract(policy_path, robot.joint_names, _contract_period(policy_path))
     if contract.format != "torchscript":
@@ -219,9 +227,11 @@ def load_adversary_config(path: Path | str, **overrides: Any) -> AdversaryTrainC
         obs_clip, terms = observation_from_table(observation, f.adversary.outputs, contract.joint_names, str(path))
     except ContractError as exc:
         raise ConfigError(str(exc)) from None
+    run_dir, export_dir = (path.parent / f.run_dir).resolve(), (path.parent / f.export_dir).resolve()
+    check_output_dirs(path, run_dir=run_dir, export_dir=export_dir)
     cfg = AdversaryTrainConfig(
         path=path, name=f.name, robot_file=robot_file, robot=robot, policy_contract=contract, seed=f.seed,
-        run_dir=(path.parent / f.run_dir).resolve(), export_dir=(path.parent / f.export_dir).resolve(),
+        run_dir=run_dir, export_dir=export_dir,
         adversary=f.adversary, terms=terms, obs_clip=float(obs_clip), observation_table=observation, reward=f.reward,
         task=task, runner=f.runner, actor=f.actor, critic=f.critic, algorithm=f.algorithm, num_threads=f.num_threads)
     ticks = 1.0 / (f.adversary.rate_hz * contract.control_period_s)

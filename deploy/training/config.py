@@ -125,8 +125,36 @@ class _TrainFile:
     symmetry: SymmetrySection | None = None  # None: no left-right symmetry
 
     def __post_init__(self) -> None:
-        if self.num_threads < 1:
-            raise ValueError(f"num_threads: expected >= 1, got {self.num_threads}")
+        check_run_file(self.seed, self.num_threads)
+
+
+MAX_THREADS = 256
+
+
+def check_envelope_scale(robot: RobotConfig, scale: float, where: str) -> None:
+    """The robot's [attack] envelope x `scale` within its field limits: refused before training, not by a
+    ValueError about a range the file never set (`orientation_max_deg` for a base-force adversary)."""
+    try:
+        robot.attack.scaled(scale)
+    except ValueError as exc:
+        raise ConfigError(f"{where} envelope_scale = {scale:g}: the robot's [attack] envelope x {scale:g} is past "
+                          f"its limits ({exc})") from None
+
+
+def check_run_file(seed: int, num_threads: int | None = None) -> None:
+    """The values every training file has: a seed numpy takes, and threads a machine can have (a million made
+    OpenBLAS fail after the robots were built)."""
+    if seed < 0:
+        raise ValueError(f"seed: expected an integer >= 0, got {seed}")
+    if num_threads is not None and not 1 <= num_threads <= MAX_THREADS:
+        raise ValueError(f"num_threads: expected 1 to {MAX_THREADS}, got {num_threads}")
+
+
+def check_output_dirs(path: Path, **dirs: Path) -> None:
+    """Refuse, before any training, a run or export folder that is an existing file: the export came at the end."""
+    for key, folder in dirs.items():
+        if folder.exists() and not folder.is_dir():
+            raise ConfigError(f"{path} {key}: {folder} is a file; expected a folder (made if missing)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,7 +236,9 @@ def load_train_config(path: Path | str, **overrides: Any) -> TrainConfig:
         task = dataclasses.replace(f.task, max_push_force_n=robot.max_push_force_n)
     except ValueError as exc:
         raise ConfigError(f"{path} [task]: {exc}") from None
+    run_dir, export_dir = (path.parent / f.run_dir).resolve(), (path.parent / f.export_dir).resolve()
+    check_output_dirs(path, run_dir=run_dir, export_dir=export_dir)
     return TrainConfig(path=path, name=f.name, robot_file=robot_file, robot=robot, seed=f.seed,
-                       run_dir=(path.parent / f.run_dir).resolve(), export_dir=(path.parent / f.export_dir).resolve(),
+                       run_dir=run_dir, export_dir=export_dir,
                        task=task, runner=f.runner, actor=f.actor, critic=f.critic, algorithm=f.algorithm,
                        num_threads=f.num_threads, symmetry=symmetry)

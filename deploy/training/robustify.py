@@ -32,7 +32,13 @@ from bus.records import build, load_toml
 from deploy.contract import PolicyContract, load_contract
 from deploy.training.anchor import install_anchor
 from deploy.training.attack_batch import BatchAttack
-from deploy.training.config import SymmetrySection, TrainConfig, load_train_config
+from deploy.training.config import (
+    SymmetrySection,
+    TrainConfig,
+    check_envelope_scale,
+    check_run_file,
+    load_train_config,
+)
 from deploy.training.export import checkpoint_infos
 from deploy.training.push_screen import PushScreen, checkpoint_number, screen_checkpoints
 from deploy.training.vec_env import RslVecEnv
@@ -114,6 +120,7 @@ class _RobustifyFile:
     select: SelectSection | None = None      # [select]: export the checkpoint the push screen ranks first
 
     def __post_init__(self) -> None:
+        check_run_file(self.seed)
         checks = {"max_iterations": self.max_iterations >= 1,
                   "critic_warmup_iterations": self.critic_warmup_iterations >= 0,
                   "adversary_fraction": 0 <= self.adversary_fraction <= 1, "envelope_scale": self.envelope_scale >= 0,
@@ -171,6 +178,7 @@ def load_robustify_config(path: Path | str, **overrides: Any) -> RobustifyConfig
                                   num_envs=overrides.get("num_envs"), task=task_table, symmetry=f.symmetry)
     except ConfigError as exc:
         raise ConfigError(f"{path} (with its [task] over {f.train_config}): {exc}") from None
+    check_envelope_scale(train.robot, f.envelope_scale, str(path))
     # A finetune may push harder than the robot's bound, for a margin at the bound; the bound itself (the
     # robot file's, what the evaluations push with) is unchanged.
     task = dataclasses.replace(train.task, max_push_force_n=f.push_force_scale * train.robot.max_push_force_n)

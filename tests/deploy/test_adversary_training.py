@@ -58,7 +58,11 @@ def test_bad_configs_are_refused_naming_the_key(tmp_path):
                           ("clip = 100.0", "clip = true", "clip"),
                           ("clip = 100.0", "clip = 100.0\nclamp = 1.0", "clamp"),
                           # drawn beyond the policy's [-1, 1], the commands would be clipped where it observes them
-                          ("lin_vel_x = [-0.5, 0.5]", "lin_vel_x = [-1.5, 0.5]", r"lin_vel_x = \[-1.5, 0.5\]")]:
+                          ("lin_vel_x = [-0.5, 0.5]", "lin_vel_x = [-1.5, 0.5]", r"lin_vel_x = \[-1.5, 0.5\]"),
+                          # a traceback about orientation_max_deg, and numpy's about the seed, until 2026-12-25
+                          ("envelope_scale = 1.0", "envelope_scale = 20.0",
+                           r"envelope_scale = 20: the robot's \[attack\] envelope x 20 is past its limits"),
+                          ("\nseed = 1\n", "\nseed = -1\n", "seed: expected an integer >= 0")]:
         bad = tmp_path / "bad.toml"
         assert old in text
         bad.write_text(text.replace(old, new, 1))

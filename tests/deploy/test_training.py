@@ -76,6 +76,12 @@ def test_the_committed_configs_load_with_the_robots_push_bounds() -> None:
     # trained on the defaults until 2026-12-25: the A1's gains for any robot
     (lambda t: t.replace("kp = 20.0\n", ""), "[task]: missing ['kp']"),
     (lambda t: t.replace("[task]", "[other]", 1), "[task]: missing ['kp', 'kd', 'action_scale']"),
+    # numpy's traceback, OpenBLAS failing after the robots were built, and the export lost after the whole run,
+    # until 2026-12-25
+    (lambda t: re.sub(r"(?m)^seed = \d+", "seed = -1", t), "seed: expected an integer >= 0, got -1"),
+    (lambda t: t.replace("num_threads = 2", "num_threads = 1000000"), "num_threads: expected 1 to 256"),
+    (lambda t: re.sub(r'(?m)^export_dir = .*', 'export_dir = "../robots/a1.toml"', t),
+     "a1.toml is a file; expected a folder (made if missing)"),
 ])
 def test_a_bad_training_config_is_refused_naming_the_key(tmp_path: Path, edit, message: str) -> None:
     bad = tmp_path / "train" / "bad.toml"
