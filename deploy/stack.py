@@ -33,6 +33,10 @@ def make_mujoco_bridge(cfg: RunConfig, seed: int, initial_joint_angles: Mapping[
 
     from sim_bridge.model import build_model
 
+    if cfg.bridge.kind not in SIM_BRIDGES:   # a CAN config's bridge is built on its buses (make_can_bridge)
+        raise ConfigError(f"{cfg.path} [bridge] kind = {cfg.bridge.kind!r}: the simulator needs a run config "
+                          f"whose bridge is one of {list(SIM_BRIDGES)}, e.g. configs/a1_sim.toml; a CAN config's "
+                          "simulated motors are `locokit emulate-can`'s")
     bridge_cls = resolve(BRIDGES, "bridge", cfg.bridge.kind)
     built = build_model(cfg.robot.model)
     if set(built.joint_names) != set(cfg.robot.joint_names):

@@ -22,6 +22,7 @@ from bus.errors import ConfigError
 
 MOTOR_FAULTS = ("drop", "delay", "duplicate", "corrupt", "wrong_id", "silent")
 BUS_FAULTS = ("busoff",)
+PARAM_FAULTS = ("delay", "wrong_id")
 DEFAULT_DELAY_MS = 10.0
 _SPEC = re.compile(r"^(?P<kind>\w+):(?P<target>[\w.-]+)(?:=(?P<param>[-+\d.eE]+))?"
                    r"(?:@(?P<start>[\d.eE+-]+?)(?:\+(?P<duration>[\d.eE]+))?)?$")
@@ -62,6 +63,12 @@ def parse_fault(text: str, joints: tuple[str, ...], buses: tuple[str, ...]) -> I
         param = float(m["param"]) if m["param"] is not None else math.nan
     except ValueError:
         raise ConfigError(f"--fault {text!r}: START, DURATION and PARAM must be numbers") from None
+    if not all(math.isfinite(v) for v in (start or 0.0, duration if m["duration"] is not None else 0.0,
+                                          param if m["param"] is not None else 0.0)):
+        raise ConfigError(f"--fault {text!r}: START, DURATION and PARAM must be finite numbers")
+    if m["param"] is not None and kind not in PARAM_FAULTS:   # it would be ignored in silence
+        raise ConfigError(f"--fault {text!r}: {kind} takes no =PARAM (only {' and '.join(PARAM_FAULTS)} do: "
+                          f"the delay in ms, the reply's id)")
     if (start is not None and start < 0) or duration <= 0:
         raise ConfigError(f"--fault {text!r}: expected START >= 0 and DURATION > 0")
     if kind == "delay" and math.isnan(param):

@@ -180,6 +180,9 @@ def test_a_campaign_scale_beyond_the_envelopes_bounds_is_refused_before_any_tria
      "--attack-set interval_s=1: an option of the attack source; give --attack too"),
     (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack", "st2", "--attack-start", "5",
       "--duration", "1"], "--attack-start 5: expected before the run ends"),
+    # a TypeError traceback (CanBridge built as a simulator) until 2026-12-25
+    (["sim", "--config", "configs/a1_hw.toml", "--duration", "1"],
+     "[bridge] kind = 'can': the simulator needs a run config whose bridge is one of ['mujoco']"),
     # taken in silence, and the one file written twice, the log lost, until 2026-12-25
     (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack-start", "1", "--duration", "2"],
      "--attack-start 1: when to arm the attack source; give --attack too"),

@@ -368,3 +368,11 @@ def test_an_emulator_wrong_id_fault_outside_a_byte_is_refused():
     for bad in ("300", "-1", "2.7"):   # crashed the emulator at its first reply, or truncated, until now
         with pytest.raises(ConfigError, match=r"the id expected an integer 0\.\.255"):
             parse_fault(f"wrong_id:FR_calf_joint={bad}", ("FR_calf_joint",), ("leg_fr",))
+    # an OverflowError traceback, a drop in place of a 1e400 ms delay, and a =PARAM ignored, until 2026-12-25
+    for bad, why in (("wrong_id:FR_calf_joint=1e400", "must be finite numbers"),
+                     ("delay:FR_calf_joint=1e400", "must be finite numbers"),
+                     ("drop:FR_calf_joint@1e400", "must be finite numbers"),
+                     ("drop:FR_calf_joint=5", "drop takes no =PARAM"), ("busoff:leg_fr=3", "busoff takes no =PARAM")):
+        with pytest.raises(ConfigError, match=why):
+            parse_fault(bad, ("FR_calf_joint",), ("leg_fr",))
+    assert parse_fault("delay:FR_calf_joint=5@1+2", ("FR_calf_joint",), ("leg_fr",)).param == 5.0
