@@ -157,6 +157,25 @@ class EmulatedMipImu:
         self.close()
 
 
+def _bounded(text: str, low: float, high: float, what: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not low < value <= high:   # NaN fails too
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+    return value
+
+
+def _rate_hz(text: str) -> float:
+    # a MIP device streams at most a few kHz; far above that the writes, not the rate, would set the pace
+    return _bounded(text, 0.0, 10_000.0, "a rate > 0 and <= 10000 Hz")
+
+
+def _duration_s(text: str) -> float:
+    return _bounded(text, 0.0, 1e9, "seconds > 0 and <= 1e9")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hw_bridge.imu_emulated",
                                      description="Stream an emulated MicroStrain MIP IMU into a serial port.")
@@ -164,10 +183,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     where.add_argument("--pty", action="store_true", help="create a pseudo-terminal and print its path")
     where.add_argument("--port", help="a serial device or pyserial URL to write to")
     parser.add_argument("--baud", type=int, default=115200)
-    parser.add_argument("--rate-hz", type=float, default=200.0)
+    parser.add_argument("--rate-hz", type=_rate_hz, default=200.0, help="samples per second, up to 10000 "
+                        "(default 200)")
     parser.add_argument("--motion", choices=sorted(MOTIONS), default="still")
     parser.add_argument("--layout", choices=("sensor", "sensor+filter"), default="sensor")
-    parser.add_argument("--duration-s", type=float, default=math.inf, help="stop after this long (default: never)")
+    parser.add_argument("--duration-s", type=_duration_s, default=math.inf,
+                        help="stop after this many seconds (default: never)")
     args = parser.parse_args(argv)
     if args.pty:
         port = PtyPair()

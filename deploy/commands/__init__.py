@@ -11,10 +11,9 @@ from typing import Any
 from bus.errors import ConfigError
 
 
-def add_config_argument(parser: argparse.ArgumentParser) -> None:
-    """The run config every command takes, named the same way everywhere."""
-    parser.add_argument("--config", required=True, type=Path,
-                        help="run config, e.g. configs/a1_sim.toml (docs/config.md)")
+def add_config_argument(parser: argparse.ArgumentParser, example: str = "configs/a1_sim.toml") -> None:
+    """The run config every command takes, named the same way everywhere; `example`: one the command takes."""
+    parser.add_argument("--config", required=True, type=Path, help=f"run config, e.g. {example} (docs/config.md)")
 
 
 def twist(text: str) -> tuple[float, float, float]:

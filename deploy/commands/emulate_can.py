@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 
+from bus.errors import ConfigError
 from deploy.commands import add_config_argument, count, output_file, positive_float, write_json
 from deploy.config import load_run_config
 
@@ -18,7 +20,7 @@ def parser() -> argparse.ArgumentParser:
         "session. The robot is held at its default pose until a motor is commanded with stiffness "
         "(docs/hardware.md).",
     )
-    add_config_argument(p)
+    add_config_argument(p, "configs/a1_hw.toml")
     p.add_argument("--duration", type=positive_float, help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--seed", type=count, default=0, help="seed of the IMU noise (default 0)")
     p.add_argument("--fault", action="append", default=[], metavar="SPEC",
@@ -37,6 +39,11 @@ def parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = parser().parse_args(argv)
     cfg = load_run_config(args.config)
+    if args.imu_rate_hz is not None and cfg.can is not None:
+        try:   # the [can.imu] checks: a rate the bridge's stale timeout allows, one the emulator can send
+            dataclasses.replace(cfg.can.imu, rate_hz=args.imu_rate_hz)
+        except ValueError as exc:
+            raise ConfigError(f"--imu-rate-hz {args.imu_rate_hz:g}: with {args.config} [can.imu]: {exc}") from None
     from hw_bridge.emulator import run_emulator
 
     report = run_emulator(cfg, faults=args.fault, seed=args.seed, duration_s=args.duration,

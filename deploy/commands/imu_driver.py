@@ -20,7 +20,7 @@ def parser() -> argparse.ArgumentParser:
         "`python -m hw_bridge.imu_emulated --pty` is a device to try it on. Exits 1 if the run published no "
         "samples or had no fresh one for more than half of it.",
     )
-    add_config_argument(p)
+    add_config_argument(p, "configs/a1_hw.toml")
     p.add_argument("--port", help="serial device or pyserial URL (default: the IMU table's port)")
     p.add_argument("--baud", type=positive_int, help="baud rate (default: the IMU table's baud)")
     p.add_argument("--duration", type=positive_float, help="seconds to run (default: until Ctrl-C)")

@@ -180,6 +180,11 @@ def test_a_campaign_scale_beyond_the_envelopes_bounds_is_refused_before_any_tria
      "--attack-set interval_s=1: an option of the attack source; give --attack too"),
     (["run", "--config", "configs/a1_sim.toml", "--lockstep", "--attack", "st2", "--attack-start", "5",
       "--duration", "1"], "--attack-start 5: expected before the run ends"),
+    # taken until 2026-12-25: a rate the bridge's IMU is always stale at, and one far past what the emulator sends
+    (["emulate-can", "--config", "configs/a1_hw.toml", "--imu-rate-hz", "5", "--duration", "1"],
+     "--imu-rate-hz 5: with configs/a1_hw.toml [can.imu]: stale_timeout_s: expected longer than one sample period"),
+    (["emulate-can", "--config", "configs/a1_hw.toml", "--imu-rate-hz", "1e8", "--duration", "1"],
+     "rate_hz: expected a rate in (0, 10000] Hz"),
     # a TypeError traceback (CanBridge built as a simulator) until 2026-12-25
     (["sim", "--config", "configs/a1_hw.toml", "--duration", "1"],
      "[bridge] kind = 'can': the simulator needs a run config whose bridge is one of ['mujoco']"),

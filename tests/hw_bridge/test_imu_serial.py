@@ -132,3 +132,12 @@ def test_emulator_on_a_port_that_cannot_open_says_so_in_one_line(capsys):
     assert main(["--port", "/dev/does-not-exist"]) == 2   # a traceback until 2026-12-25
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "cannot open --port /dev/does-not-exist" in err[0]
+
+
+@pytest.mark.parametrize("flag, value", [("--rate-hz", "0"), ("--rate-hz", "nan"), ("--rate-hz", "inf"),
+                                         ("--rate-hz", "1e9"), ("--duration-s", "-1"), ("--duration-s", "nan")])
+def test_emulator_flags_out_of_range_are_refused_at_parse(flag, value, capsys):
+    # ValueError and ZeroDivisionError tracebacks, or 0 samples and exit 0, until 2026-12-25
+    with pytest.raises(SystemExit) as exit_:
+        main(["--port", "loop://", flag, value])
+    assert exit_.value.code == 2 and f"argument {flag}: expected" in capsys.readouterr().err
