@@ -105,7 +105,8 @@ class CanConfig:
         require(0 <= self.poll_lead_s <= 0.01, "poll_lead_s", "0 <= s <= 0.01 (a tick is 0.02 s)", self.poll_lead_s)
         require(self.missed_replies >= 1, "missed_replies", ">= 1 consecutive ticks", self.missed_replies)
         require(0 <= self.startup_margin_rad <= 0.5, "startup_margin_rad", "0..0.5 rad", self.startup_margin_rad)
-        require(self.startup_attempts >= 1, "startup_attempts", ">= 1", self.startup_attempts)
+        # each probe waits out the reply timeout: a thousand is minutes of start-up, a billion is months
+        require(1 <= self.startup_attempts <= 100, "startup_attempts", "1 to 100", self.startup_attempts)
         require(0 <= self.shutdown_damping_s <= 10, "shutdown_damping_s", "0..10 s", self.shutdown_damping_s)
         require(self.firmware_timeout_s > 0, "firmware_timeout_s", "> 0 s", self.firmware_timeout_s)
         clash = sorted(set(self.actuators) & set(ACTUATORS))

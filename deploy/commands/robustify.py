@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from bus.errors import ConfigError
-from deploy.commands import count, positive_int
+from deploy.commands import count, non_negative_float, positive_int
 from deploy.training.robustify import load_robustify_config
 
 
@@ -24,8 +24,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--adversary", type=Path, help="the adversary's contract (default: the config's)")
     p.add_argument("--policy", type=Path, help="the exported policy's contract to start from (default: the config's)")
     p.add_argument("--checkpoint", type=Path, help="the policy's rsl_rl checkpoint: warm-starts the critic too")
-    p.add_argument("--fraction", type=float, help="share of environments under attack (default: the config's)")
-    p.add_argument("--anchor-coef", type=float,
+    p.add_argument("--fraction", type=non_negative_float,
+                   help="share of environments under attack, 0 to 1 (default: the config's)")
+    p.add_argument("--anchor-coef", type=non_negative_float,
                    help="hold the actor near its start on the unattacked environments, 0 = off (default: the config's)")
     p.add_argument("--max-iterations", type=positive_int, help="finetuning iterations after the critic's warm-up")
     p.add_argument("--num-envs", type=positive_int,

@@ -121,14 +121,19 @@ class _RobustifyFile:
 
     def __post_init__(self) -> None:
         check_run_file(self.seed)
-        checks = {"max_iterations": self.max_iterations >= 1,
-                  "critic_warmup_iterations": self.critic_warmup_iterations >= 0,
-                  "adversary_fraction": 0 <= self.adversary_fraction <= 1, "envelope_scale": self.envelope_scale >= 0,
-                  "init_std": self.init_std > 0, "learning_rate": self.learning_rate > 0,
-                  "schedule": self.schedule in ("fixed", "adaptive"), "push_force_scale": self.push_force_scale >= 0,
-                  "anchor_coef": self.anchor_coef >= 0 and (self.anchor_coef == 0 or self.adversary_fraction < 1)}
-        if bad := [k for k, ok in checks.items() if not ok]:
-            raise ValueError(f"out of range: {', '.join(f'{k}={getattr(self, k)!r}' for k in bad)}")
+        checks = {"max_iterations": (self.max_iterations >= 1, ">= 1"),
+                  "critic_warmup_iterations": (self.critic_warmup_iterations >= 0, ">= 0"),
+                  "adversary_fraction": (0 <= self.adversary_fraction <= 1, "0 to 1"),
+                  "envelope_scale": (self.envelope_scale >= 0, ">= 0"), "init_std": (self.init_std > 0, "> 0"),
+                  "learning_rate": (self.learning_rate > 0, "> 0"),
+                  "schedule": (self.schedule in ("fixed", "adaptive"), "fixed or adaptive"),
+                  "push_force_scale": (self.push_force_scale >= 0, ">= 0"),
+                  "anchor_coef": (self.anchor_coef >= 0, ">= 0")}
+        if bad := [f"{k}: expected {want}, got {getattr(self, k)!r}" for k, (ok, want) in checks.items() if not ok]:
+            raise ValueError("; ".join(bad))
+        if self.anchor_coef > 0 and self.adversary_fraction == 1:   # the anchor holds the unattacked envs only
+            raise ValueError(f"anchor_coef = {self.anchor_coef!r} with adversary_fraction = 1: no environment is "
+                             "left unattacked to anchor; expected anchor_coef = 0 or adversary_fraction < 1")
 
 
 @dataclass(frozen=True, slots=True)

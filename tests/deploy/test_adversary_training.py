@@ -181,6 +181,14 @@ def test_robustify_finetunes_at_its_own_learning_rate_and_schedule(tmp_path):
         _robustify_file(tmp_path, bad)
         with pytest.raises(ConfigError, match="anchor_coef"):
             load_robustify_config(tmp_path / "robust.toml")
+    # each value named with its range; "out of range: adversary_fraction=2.0, anchor_coef=0.1" until 2026-12-25,
+    # and an envelope x 20 a ValueError about orientation_max_deg
+    for bad, why in (("adversary_fraction = 2.0\n", r"adversary_fraction: expected 0 to 1, got 2\.0$"),
+                     ("learning_rate = nan\n", "expected finite numbers"),
+                     ("envelope_scale = 20.0\n", r"envelope_scale = 20: the robot's \[attack\] envelope x 20")):
+        _robustify_file(tmp_path, bad)
+        with pytest.raises(ConfigError, match=why):
+            load_robustify_config(tmp_path / "robust.toml")
 
 
 def test_robustify_can_push_harder_than_the_robots_bound(tmp_path):

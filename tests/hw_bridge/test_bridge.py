@@ -376,3 +376,11 @@ def test_an_emulator_wrong_id_fault_outside_a_byte_is_refused():
         with pytest.raises(ConfigError, match=why):
             parse_fault(bad, ("FR_calf_joint",), ("leg_fr",))
     assert parse_fault("delay:FR_calf_joint=5@1+2", ("FR_calf_joint",), ("leg_fr",)).param == 5.0
+
+
+@pytest.mark.parametrize("attempts", [0, 101, 1_000_000_000])
+def test_start_up_probes_are_bounded(attempts):
+    # a billion was taken until 2026-12-25: a start-up that probed a silent motor for months
+    cfg = virtual_config()
+    with pytest.raises(ValueError, match=r"startup_attempts: expected 1 to 100"):
+        dataclasses.replace(cfg.can, startup_attempts=attempts)
