@@ -152,7 +152,7 @@ def _weak_calf(doc: dict) -> None:
      r"FR_hip_joint\] startup_range_rad: \[-7.0, 7.0\] rad is \[-14.00, 14.00\] rad at the motor"),
     # named "a1.toml.ModelSpec.physics_dt_s" until 2026-12-25
     ("configs/robots/a1.toml", lambda d: d["model"].update(physics_dt_s=-0.005),
-     r"a1.toml.model: physics_dt_s: expected > 0 s, got -0.005"),
+     r"a1.toml.model: physics_dt_s: expected 0 < dt <= 0.1 s, got -0.005"),
     # a finetune that could screen no checkpoint (found only at its end until 2026-12-25)
     ("configs/robustify/a1_flat_700_push.toml", lambda d: d.update(select={"from_checkpoint": 5000}),
      r"from_checkpoint = 5000: expected at most 219"),
