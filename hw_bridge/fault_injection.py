@@ -58,15 +58,13 @@ def parse_fault(text: str, joints: tuple[str, ...], buses: tuple[str, ...]) -> I
         what = "bus" if kind in BUS_FAULTS else "joint"
         raise ConfigError(f"--fault {text!r}: {what} expected one of {list(names)}, got {target!r}")
     try:
-        start = float(m["start"]) if m["start"] is not None else None
-        duration = float(m["duration"]) if m["duration"] is not None else math.inf
-        param = float(m["param"]) if m["param"] is not None else math.nan
+        given = {k: float(m[k]) for k in ("start", "duration", "param") if m[k] is not None}
     except ValueError:
         raise ConfigError(f"--fault {text!r}: START, DURATION and PARAM must be numbers") from None
-    if not all(math.isfinite(v) for v in (start or 0.0, duration if m["duration"] is not None else 0.0,
-                                          param if m["param"] is not None else 0.0)):
+    if not all(math.isfinite(v) for v in given.values()):
         raise ConfigError(f"--fault {text!r}: START, DURATION and PARAM must be finite numbers")
-    if m["param"] is not None and kind not in PARAM_FAULTS:   # it would be ignored in silence
+    start, duration, param = given.get("start"), given.get("duration", math.inf), given.get("param", math.nan)
+    if "param" in given and kind not in PARAM_FAULTS:   # it would be ignored in silence
         raise ConfigError(f"--fault {text!r}: {kind} takes no =PARAM (only {' and '.join(PARAM_FAULTS)} do: "
                           f"the delay in ms, the reply's id)")
     if (start is not None and start < 0) or duration <= 0:
