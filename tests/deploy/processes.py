@@ -15,7 +15,6 @@ from pathlib import Path
 from bus import topics
 from bus.zenoh_transport import ZenohTransport
 from deploy.config import load_run_config
-from tests.waiting import wait_for  # noqa: F401  (the process tests import it from here)
 
 ROOT = Path(__file__).resolve().parents[2]
 

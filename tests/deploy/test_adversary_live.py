@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from bus.messages import AttackFrame, Event, OperatorRequest, Status
-from tests.deploy.processes import ROOT, Probe, locokit, stop, wait_for, write_config
+from tests.deploy.processes import ROOT, Probe, locokit, stop, write_config
+from tests.waiting import wait_for
 
 # ANYmal C, the paper's robot: its adversary switches the push's direction as the robot turns. The A1's holds one
 # saturated diagonal push, which a robot that has turned into it sometimes walks against for good (about 1 in 15

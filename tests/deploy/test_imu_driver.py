@@ -16,7 +16,7 @@ from hw_bridge.imu_bus import BusImu
 from hw_bridge.imu_config import ImuConfig
 from hw_bridge.imu_emulated import EmulatedMipImu, PtyPair, still
 from hw_bridge.imu_mip import encode_filter_quaternion, encode_imu_packet
-from tests.deploy.processes import wait_for
+from tests.waiting import wait_for
 
 # The driver's own session: listens on a free port, so main() runs without a daemon to reach.
 ALONE = '[bus.imu_driver]\nmode = "peer"\nlisten = ["tcp/127.0.0.1:0"]\n'

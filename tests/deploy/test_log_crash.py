@@ -12,7 +12,8 @@ from mcap.reader import make_reader
 from bus.messages import Status
 from deploy.log_reader import read_run
 from deploy.log_tools import recover_log
-from tests.deploy.processes import Probe, locokit, stop, wait_for, write_config
+from tests.deploy.processes import Probe, locokit, stop, write_config
+from tests.waiting import wait_for
 
 
 def last_status_s(path) -> float:

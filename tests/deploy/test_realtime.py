@@ -16,8 +16,9 @@ from bus.messages import JointCommand, SensorFrame
 from bus.zenoh_transport import ZenohTransport
 from deploy.config import load_run_config
 from deploy.runner import run_daemon
-from tests.deploy.processes import locokit, stop, wait_for, write_config
+from tests.deploy.processes import locokit, stop, write_config
 from tests.docs_fields import undocumented
+from tests.waiting import wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from bus.messages import Event, JointCommand, SensorFrame, Status
-from tests.deploy.processes import Probe, console, locokit, stop, wait_for, write_config
+from tests.deploy.processes import Probe, console, locokit, stop, write_config
+from tests.waiting import wait_for
 
 PERIOD = 0.02
 
